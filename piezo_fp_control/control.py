@@ -1,0 +1,320 @@
+"""Sliding-mode position and impedance force control with smooth switching (paper III).
+
+The plant seen by the controller after hysteresis compensation (paper eq. 6)::
+
+    M x'' + C x' + K x = u - F_e + P(t)
+
+with *nominal* M, C, K (the controller's, not the plant's) and a bounded perturbation P that
+collects model error, hysteresis-compensation error and unmodelled dynamics.
+
+Position law (eq. 7, 8, 11; as printed). With ``e = x_d - x``::
+
+    S_p = e' + lambda_1 e + lambda_2 int(e)
+    u_p = M x_d'' + M lambda_1 e' + M lambda_2 e + C x^' + K x + eta_1 S_p + eta_2 sat(S_p/eps_1)
+    =>  M S_p' = -eta_1 S_p - eta_2 sat(S_p / eps_1) - P
+
+Force law, derived here from eq. 6 and 12 (the paper's eq. 14, 15, 16 and 18 disagree).
+Impedance error ``I = M_c x'' + C_c x' - F_d + F_e`` and, from the switch time t_s,
+``S_f = (1/M_c) int_{t_s}^t I = (x' - x'_s) + (C_c/M_c)(x - x_s) + (1/M_c) int(F_e - F_d)``
+(eq. 14 keeps the ``x`` that the print drops; starting the integral at the switch makes
+``S_f(t_s) = 0``). Then ``S_f' = x'' + (C_c x' + F_e - F_d)/M_c`` and, with eq. 6,
+``M S_f' = u - F_e + P - C x' - K x + (M/M_c)(C_c x' + F_e - F_d)``. Choosing::
+
+    u_f = C x^' + K x + F_e - (M/M_c)(C_c x^' + F_e - F_d) - eta_3 sat(S_f/eps_2) - eta_4 S_f
+    =>  M S_f' = -eta_3 sat(S_f/eps_2) - eta_4 S_f + P
+
+so ``V = S_f^2 / 2`` decreases outside the boundary layer whenever ``eta_3 > |P|``: the
+robust term enters with a *minus* sign (eq. 16 is right, eq. 15 is not) and the ``K x`` of
+eq. 15 stays in (eq. 18 drops it). ``eta_4`` is the linear term that eq. 8 has as
+``eta_1``; set it to 0 for the paper's form. On ``S_f = 0`` the stage obeys the target
+impedance ``M_c x'' + C_c x' = F_d - F_e`` exactly.
+
+Switching (III.C, III.D): in force mode the desired position converges to the actual one
+(first order, ``track_time_constant_s``) and the position integral is frozen, so V_P2F stays
+constant; on the switch back a cubic spline of duration ``spline_duration_s`` from the
+position and velocity at the switch joins the retraction trajectory (C1 reference). Each
+incoming law is initialised so that its first command equals the last command of the law it
+replaces (bumpless transfer: the position law's disturbance estimate is carried into the
+force law and back), so the voltage does not step at a switch.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+from .config import check_range
+from .errors import ConfigError
+from .supervisor import Mode, Phase, SwitchingSupervisor
+from .trajectory import HermiteSpline, RetractPlan
+
+__all__ = ['ControllerParams', 'HighGainObserver', 'FPController', 'sat']
+
+
+def sat(x: float) -> float:
+    """Saturation: ``x`` clipped to [-1, 1]."""
+    return 1.0 if x > 1.0 else (-1.0 if x < -1.0 else x)
+
+
+@dataclasses.dataclass(frozen=True)
+class ControllerParams:
+    """Gains and nominal model of the switching controller (SI units)."""
+
+    control_rate_hz: float = 1000.0
+    nominal_mass_kg: float = 0.070
+    nominal_damping_n_s_per_m: float = 30.0
+    nominal_stiffness_n_per_m: float = 1.75e5
+    lambda_1_per_s: float = 800.0
+    lambda_2_per_s2: float = 160000.0
+    eta_1_n_s_per_m: float = 100.0
+    eta_2_n: float = 1.0
+    boundary_layer_1_m_per_s: float = 0.05
+    impedance_mass_kg: float = 0.125
+    impedance_damping_n_s_per_m: float = 100.0
+    eta_3_n: float = 1.0
+    eta_4_n_s_per_m: float = 100.0
+    boundary_layer_2_m_per_s: float = 0.05
+    observer_epsilon_s: float = 0.003
+    observer_alpha_1: float = 2.0
+    observer_alpha_2: float = 1.0
+    f_p2f_n: float = 0.015
+    f_f2p_n: float = 0.017
+    debounce_samples: int = 2
+    spline_duration_s: float = 0.05
+    track_time_constant_s: float = 0.02
+
+    def validate(self) -> None:
+        """Raise :class:`ConfigError` naming the first inconsistent field."""
+        positive = ['control_rate_hz', 'nominal_mass_kg', 'nominal_stiffness_n_per_m',
+                    'lambda_1_per_s', 'lambda_2_per_s2', 'boundary_layer_1_m_per_s',
+                    'impedance_mass_kg', 'impedance_damping_n_s_per_m',
+                    'boundary_layer_2_m_per_s', 'observer_epsilon_s', 'observer_alpha_1',
+                    'observer_alpha_2', 'f_p2f_n', 'f_f2p_n', 'spline_duration_s',
+                    'track_time_constant_s']
+        for name in positive:
+            check_range(name, getattr(self, name), 0.0, low_open=True)
+        for name in ('nominal_damping_n_s_per_m', 'eta_1_n_s_per_m', 'eta_2_n', 'eta_3_n',
+                     'eta_4_n_s_per_m'):
+            check_range(name, getattr(self, name), 0.0)
+        if self.debounce_samples < 1:
+            raise ConfigError('debounce_samples', f'must be >= 1, got {self.debounce_samples}')
+        dt = 1.0 / self.control_rate_hz
+        g1 = self.observer_alpha_1 * dt / self.observer_epsilon_s
+        g2 = self.observer_alpha_2 * (dt / self.observer_epsilon_s) ** 2
+        if not (0 < g1 < 2 and 0 < g2 < 4 - 2 * g1):
+            raise ConfigError('observer_epsilon_s', f'observer unstable at this rate (gains '
+                              f'{g1:.3g}, {g2:.3g}): increase epsilon or the control rate')
+        if self.spline_duration_s < 2 * dt:
+            raise ConfigError('spline_duration_s', f'must be >= 2 control periods ({2 * dt:g} s)')
+        if self.f_f2p_n >= 0.5 and self.f_f2p_n > 10 * self.f_p2f_n:
+            raise ConfigError('f_f2p_n', 'implausibly far above f_p2f_n')
+
+
+class HighGainObserver:
+    """Discrete high-gain observer of position and velocity from the position sensor.
+
+    Continuous form ``x^' = v^ + (alpha_1/eps)(y - x^)``, ``v^' = (alpha_2/eps^2)(y - x^)``,
+    implemented as predictor-corrector with gains ``g1 = alpha_1 T/eps``,
+    ``g2 = alpha_2 (T/eps)^2`` so that the estimate at sample k uses the measurement at k.
+    """
+
+    def __init__(self, dt: float, epsilon: float, alpha_1: float, alpha_2: float):
+        self.dt = dt
+        self.g1 = alpha_1 * dt / epsilon
+        self.g2 = alpha_2 * (dt / epsilon) ** 2 / dt
+        self.x = 0.0
+        self.v = 0.0
+
+    def reset(self, x: float, v: float = 0.0) -> None:
+        """Start at position ``x`` with velocity ``v``."""
+        self.x, self.v = x, v
+
+    def update(self, y: float) -> tuple[float, float]:
+        """Feed a measurement; returns (position, velocity) estimates."""
+        xp = self.x + self.dt * self.v
+        r = y - xp
+        self.x = xp + self.g1 * r
+        self.v += self.g2 * r
+        return self.x, self.v
+
+
+@dataclasses.dataclass
+class ControlOutput:
+    """What the controller did at one sample (for commands, diagnostics and the record)."""
+
+    effort_n: float
+    mode: Mode
+    switched: bool
+    x_ref_m: float
+    v_ref_m_per_s: float
+    f_ref_n: float
+    s_p: float
+    s_f: float
+
+
+class FPController:
+    """The switching controller: observer, supervisor, both sliding-mode laws, handover.
+
+    ``step`` is called once per control sample with the measurements and the current
+    reference segments (from the task) and returns the control effort ``u`` in N.
+    """
+
+    def __init__(self, params: ControllerParams):
+        params.validate()
+        self.p = params
+        self.dt = 1.0 / params.control_rate_hz
+        self.observer = HighGainObserver(self.dt, params.observer_epsilon_s,
+                                         params.observer_alpha_1, params.observer_alpha_2)
+        self.supervisor = SwitchingSupervisor(params.f_p2f_n, params.f_f2p_n,
+                                              params.debounce_samples)
+        self.reset(0.0)
+
+    def set_params(self, params: ControllerParams) -> None:
+        """Swap in new gains at the next step (validated first; state is kept)."""
+        params.validate()
+        if params.control_rate_hz != self.p.control_rate_hz:
+            raise ConfigError('control_rate_hz', 'cannot change while running')
+        self.p = params
+        o = self.observer
+        o.g1 = params.observer_alpha_1 * self.dt / params.observer_epsilon_s
+        o.g2 = params.observer_alpha_2 * (self.dt / params.observer_epsilon_s) ** 2 / self.dt
+        s = self.supervisor
+        s.f_p2f_n, s.f_f2p_n, s.debounce = (params.f_p2f_n, params.f_f2p_n,
+                                            params.debounce_samples)
+
+    def reset(self, position_m: float) -> None:
+        """Position mode, at rest at ``position_m``, no integral history."""
+        self.observer.reset(position_m)
+        self.supervisor.reset()
+        self.int_e = 0.0
+        self.int_f = 0.0
+        self.x_sw = position_m
+        self.v_sw = 0.0
+        self.u_hold = 0.0
+        self.track_offset = 0.0
+        self.spline: HermiteSpline | None = None
+        self.retract = None
+        self._segment = None
+        self.last_u = self.p.nominal_stiffness_n_per_m * position_m
+        self.x_ref = position_m
+        self.v_ref = 0.0
+
+    @property
+    def mode(self) -> Mode:
+        """Current control mode."""
+        return self.supervisor.mode
+
+    # -- the two laws -------------------------------------------------------------------------
+    def _position_terms(self, y: float, v_hat: float, xd: float, vd: float, ad: float):
+        p = self.p
+        m = p.nominal_mass_kg
+        e = xd - y
+        ed = vd - v_hat
+        base = (m * ad + m * p.lambda_1_per_s * ed + m * p.lambda_2_per_s2 * e
+                + p.nominal_damping_n_s_per_m * v_hat + p.nominal_stiffness_n_per_m * y)
+        return e, ed, base
+
+    def _robust_p(self, s: float) -> float:
+        p = self.p
+        return p.eta_1_n_s_per_m * s + p.eta_2_n * sat(s / p.boundary_layer_1_m_per_s)
+
+    def _inverse_robust_p(self, target: float) -> float:
+        """The S_p at which the robust position term equals ``target`` (it is monotone)."""
+        p = self.p
+        e1, e2, b = p.eta_1_n_s_per_m, p.eta_2_n, p.boundary_layer_1_m_per_s
+        inner = e1 + e2 / b
+        if abs(target) <= inner * b:
+            return target / inner
+        if e1 == 0.0:
+            return math.copysign(b, target)
+        return (target - math.copysign(e2, target)) / e1
+
+    def _force_terms(self, y: float, v_hat: float, f: float, fd: float) -> float:
+        p = self.p
+        ratio = p.nominal_mass_kg / p.impedance_mass_kg
+        return (p.nominal_damping_n_s_per_m * v_hat + p.nominal_stiffness_n_per_m * y + f
+                - ratio * (p.impedance_damping_n_s_per_m * v_hat + f - fd))
+
+    def _s_f(self, y: float, v_hat: float) -> float:
+        p = self.p
+        return ((v_hat - self.v_sw) + p.impedance_damping_n_s_per_m / p.impedance_mass_kg
+                * (y - self.x_sw) + self.int_f / p.impedance_mass_kg)
+
+    def _robust_f(self, s: float) -> float:
+        p = self.p
+        return -p.eta_3_n * sat(s / p.boundary_layer_2_m_per_s) - p.eta_4_n_s_per_m * s
+
+    # -- one sample ---------------------------------------------------------------------------
+    def step(self, t: float, position_m: float, force_n: float, phase: Phase,
+             position_segment, force_segment) -> ControlOutput:
+        """One control sample: measurements in, control effort ``u`` (N) out."""
+        p = self.p
+        dt = self.dt
+        x_hat, v_hat = self.observer.update(position_m)
+        switched = self.supervisor.update(phase, force_n)
+        mode = self.supervisor.mode
+        fd = force_segment.evaluate(t)[0] if force_segment is not None else 0.0
+        s_p = s_f = 0.0
+        if mode is Mode.FORCE:
+            if switched:                                      # P2F: hand over
+                xd, vd, ad = self._position_reference(t, position_segment)
+                e, ed, base = self._position_terms(position_m, v_hat, xd, vd, ad)
+                s_prev = ed + p.lambda_1_per_s * e + p.lambda_2_per_s2 * self.int_e
+                u_prev = base + self._robust_p(s_prev)
+                self.x_sw, self.v_sw, self.int_f = position_m, v_hat, 0.0
+                self.u_hold = u_prev - self._force_terms(position_m, v_hat, force_n, fd)
+                self.track_offset = xd - x_hat
+            else:
+                self.int_f += (force_n - fd) * dt
+                self.track_offset *= math.exp(-dt / p.track_time_constant_s)
+            s_f = self._s_f(position_m, v_hat)
+            u = self._force_terms(position_m, v_hat, force_n, fd) + self._robust_f(s_f) \
+                + self.u_hold
+            self.x_ref = x_hat + self.track_offset
+            self.v_ref = v_hat - self.track_offset / p.track_time_constant_s
+        else:
+            if switched:                                      # F2P: spline + hand over
+                u_prev = (self._force_terms(position_m, v_hat, force_n, fd)
+                          + self._robust_f(self._s_f(position_m, v_hat)) + self.u_hold)
+                self._start_spline(t, x_hat, v_hat, position_segment)
+                xd, vd, ad = self._position_reference(t, position_segment)
+                e, ed, base = self._position_terms(position_m, v_hat, xd, vd, ad)
+                s_star = self._inverse_robust_p(u_prev - base)
+                self.int_e = (s_star - ed - p.lambda_1_per_s * e) / p.lambda_2_per_s2
+            else:
+                xd, vd, ad = self._position_reference(t, position_segment)
+                e, ed, base = self._position_terms(position_m, v_hat, xd, vd, ad)
+                self.int_e += e * dt
+            s_p = ed + p.lambda_1_per_s * e + p.lambda_2_per_s2 * self.int_e
+            u = base + self._robust_p(s_p)
+            self.x_ref, self.v_ref = xd, vd
+        self.last_u = u
+        return ControlOutput(u, mode, switched, self.x_ref, self.v_ref, fd, s_p, s_f)
+
+    def _start_spline(self, t: float, x_hat: float, v_hat: float, segment) -> None:
+        self._segment = segment
+        if isinstance(segment, RetractPlan):
+            self.retract = segment.anchor(t, x_hat)
+            target = self.retract
+        else:
+            self.retract = None
+            target = segment
+        t1 = t + self.p.spline_duration_s
+        p1, v1, _ = target.evaluate(t1) if target is not None else (x_hat, 0.0, 0.0)
+        self.spline = HermiteSpline(t, self.p.spline_duration_s, x_hat, v_hat, p1, v1)
+
+    def _position_reference(self, t: float, segment) -> tuple[float, float, float]:
+        if segment is not self._segment:       # a new plan from the task: forget the anchor
+            self._segment = segment
+            self.retract = None
+        if self.spline is not None:
+            if t < self.spline.t0_s + self.spline.duration_s:
+                return self.spline.evaluate(t)
+            self.spline = None
+        if isinstance(segment, RetractPlan):
+            if self.retract is None:           # retracting without a switch: anchor here
+                self.retract = segment.anchor(t, self.x_ref)
+            return self.retract.evaluate(t)
+        if segment is None:
+            return self.x_ref, 0.0, 0.0
+        return segment.evaluate(t)

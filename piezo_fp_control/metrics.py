@@ -1,0 +1,93 @@
+"""Figures of a run, computed from its time series (in-process or recorded), SI units.
+
+Definitions (the keys of ``summary.json``):
+
+* ``position_error_max_m``: max |x_ref - x_true| over samples in position mode during the
+  free-motion phases (approach and retraction); ``..._measured_m`` uses the sensor.
+* ``force_error_max_n``: max |F_ref - F_true| during the hold phase; ``..._measured_n`` uses
+  the (tared) force sensor.
+* ``contact_overshoot_pct``: 100 (peak true force in the 50 ms after the P2F switch - F_P2F)
+  / F_P2F (negative: the force never exceeded the threshold there).
+* ``force_overshoot_pct``: 100 (peak true force in loading+hold - F_d) / F_d.
+* ``mode_switches``: number of mode changes.
+* ``reference_jump_max_m``: at the switch samples, max |x_ref[k] - (x_ref[k-1] +
+  v_ref[k-1] T)|: how far the reference leaves its own first-order continuation;
+  ``reference_slope_jump_max_m_per_s``: max |v_ref[k] - v_ref[k-1]| there.
+* ``voltage_step_at_switch_max_v``: max |v[k] - v[k-1]| over the switch sample and the next;
+  ``voltage_step_elsewhere_p99_v``: 99th percentile of |v[k] - v[k-1]| over the other samples
+  of the cycle.
+"""
+
+from __future__ import annotations
+
+from typing import Mapping
+
+import numpy as np
+
+from .supervisor import Mode, Phase
+
+__all__ = ['SERIES_FIELDS', 'compute_summary']
+
+#: Channels of a run's time series, in ``series.npz`` and in the recorder.
+SERIES_FIELDS = (
+    't_s', 'phase', 'mode', 'x_true_m', 'v_true_m_per_s', 'f_true_n', 'x_meas_m', 'f_meas_n',
+    'x_ref_m', 'v_ref_m_per_s', 'f_ref_n', 'x_hat_m', 'v_hat_m_per_s', 'effort_n',
+    'voltage_v', 'hysteresis_m', 's_p', 's_f',
+)
+
+
+def compute_summary(s: Mapping[str, np.ndarray], f_p2f_n: float, f_d_n: float,
+                    dt_s: float) -> dict:
+    """The summary figures of a run from its series (see the module docstring)."""
+    phase = np.asarray(s['phase'])
+    mode = np.asarray(s['mode'])
+    t = np.asarray(s['t_s'])
+    in_cycle = (phase != Phase.IDLE)
+    free = np.isin(phase, (Phase.APPROACH, Phase.RETRACT)) & (mode == Mode.POSITION)
+    hold = phase == Phase.HOLD
+    contact = np.isin(phase, (Phase.LOADING, Phase.HOLD))
+    out: dict = {}
+
+    def amax(x, mask):
+        return float(np.max(np.abs(x[mask]))) if np.any(mask) else float('nan')
+
+    out['position_error_max_m'] = amax(s['x_ref_m'] - s['x_true_m'], free)
+    out['position_error_max_measured_m'] = amax(s['x_ref_m'] - s['x_meas_m'], free)
+    out['force_error_max_n'] = amax(s['f_ref_n'] - s['f_true_n'], hold)
+    out['force_error_max_measured_n'] = amax(s['f_ref_n'] - s['f_meas_n'], hold)
+
+    sw = np.flatnonzero(np.diff(mode) != 0) + 1
+    out['mode_switches'] = int(sw.size)
+    p2f = [k for k in sw if mode[k] == Mode.FORCE]
+    if p2f:
+        k0 = p2f[0]
+        window = (t >= t[k0]) & (t <= t[k0] + 0.050)
+        peak = float(np.max(s['f_true_n'][window]))
+        out['contact_overshoot_pct'] = 100.0 * (peak - f_p2f_n) / f_p2f_n
+    else:
+        out['contact_overshoot_pct'] = float('nan')
+    out['force_overshoot_pct'] = (100.0 * (float(np.max(s['f_true_n'][contact])) - f_d_n)
+                                  / f_d_n) if np.any(contact) else float('nan')
+
+    x_ref, v_ref, volt = (np.asarray(s[k]) for k in ('x_ref_m', 'v_ref_m_per_s', 'voltage_v'))
+    jumps, slopes = [], []
+    for k in sw:
+        if k < 1:
+            continue
+        jumps.append(abs(x_ref[k] - (x_ref[k - 1] + v_ref[k - 1] * dt_s)))
+        slopes.append(abs(v_ref[k] - v_ref[k - 1]))
+    out['reference_jump_max_m'] = float(max(jumps)) if jumps else 0.0
+    out['reference_slope_jump_max_m_per_s'] = float(max(slopes)) if slopes else 0.0
+
+    dv = np.abs(np.diff(volt, prepend=volt[0]))
+    at_switch = np.zeros(dv.size, dtype=bool)
+    for k in sw:
+        at_switch[k:k + 2] = True
+    elsewhere = in_cycle & ~at_switch
+    elsewhere[:1] = False
+    out['voltage_step_at_switch_max_v'] = float(np.max(dv[at_switch])) if sw.size else 0.0
+    out['voltage_step_elsewhere_p99_v'] = float(np.percentile(dv[elsewhere], 99)) \
+        if np.any(elsewhere) else float('nan')
+    out['peak_force_n'] = float(np.max(s['f_true_n']))
+    out['phases_seen'] = sorted({Phase(int(p)).name for p in np.unique(phase)})
+    return out

@@ -1,0 +1,274 @@
+"""The whole experiment in one process: identification, open-loop check, the switching cycle.
+
+The same core objects that the ROS nodes wrap are stepped here in the order the distributed
+loop uses at each control sample k::
+
+    task.step(t_k, mode_{k-1})  ->  phase_k, reference segments
+    controller.step(t_k, y_k, f_k, phase_k, segments)  ->  u_k, mode_k
+    compensator.step(u_k)  ->  v_k
+    stage.step(v_k)  ->  y_{k+1}, f_{k+1}   (held for one control period)
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import glob
+import os
+import time
+from typing import Any, Callable, Mapping
+
+import numpy as np
+
+from .compensator import Compensator, CompensatorParams, check_matching_rates
+from .config import build_settings, check_range, load_params_files
+from .control import ControllerParams, FPController
+from .errors import ConfigError
+from .hysteresis import IdentificationResult, ModifiedPI, identify, model_from_params
+from .metrics import SERIES_FIELDS, compute_summary
+from .plant import Stage, StageParams
+from .supervisor import Mode, Phase
+from .task import CellTask, TaskParams
+
+__all__ = ['IdentifyParams', 'SimConfig', 'load_config', 'identification_excitation',
+           'run_identification', 'open_loop_check', 'run_experiment', 'default_config_dir']
+
+
+@dataclasses.dataclass(frozen=True)
+class IdentifyParams:
+    """Identification excitation and model size (node ``pi_identify``)."""
+
+    frequency_hz: float = 1.0
+    cycles: int = 10
+    final_amplitude_ratio: float = 0.1
+    n_play: int = 12
+    n_deadzone: int = 6
+    descent_s: float = 0.5
+    control_rate_hz: float = 1000.0
+    v_min_v: float = -20.0
+    v_max_v: float = 120.0
+
+    def validate(self) -> None:
+        """Raise :class:`ConfigError` naming the first field out of range."""
+        check_range('frequency_hz', self.frequency_hz, 0.0, 20.0, low_open=True)
+        check_range('final_amplitude_ratio', self.final_amplitude_ratio, 0.0, 1.0,
+                    low_open=True)
+        check_range('descent_s', self.descent_s, 0.0, low_open=True)
+        if self.cycles < 2:
+            raise ConfigError('cycles', f'must be >= 2, got {self.cycles}')
+        if not 2 <= self.n_play <= 100:
+            raise ConfigError('n_play', f'must be in [2, 100], got {self.n_play}')
+        if not 0 <= self.n_deadzone <= 50:
+            raise ConfigError('n_deadzone', f'must be in [0, 50], got {self.n_deadzone}')
+        check_range('v_max_v', self.v_max_v, self.v_min_v, low_open=True)
+
+
+@dataclasses.dataclass(frozen=True)
+class SimConfig:
+    """Every setting of the experiment, one dataclass per node."""
+
+    stage: StageParams
+    controller: ControllerParams
+    compensator: CompensatorParams
+    task: TaskParams
+    identify: IdentifyParams
+    weights: Mapping[str, Any] | None = None      # pi.* parameters, when a file gave them
+
+    def validate(self) -> None:
+        """Cross-node consistency (each dataclass already checked itself)."""
+        check_matching_rates(self.controller.control_rate_hz, self.stage.control_rate_hz)
+        check_matching_rates(self.compensator.control_rate_hz, self.stage.control_rate_hz)
+        for name in ('v_min_v', 'v_max_v', 'v_home_v'):
+            if getattr(self.compensator, name) != getattr(self.stage, name):
+                raise ConfigError(name, 'stage and compensator disagree')
+        if self.task.f_p2f_n != self.controller.f_p2f_n:
+            raise ConfigError('f_p2f_n', 'task and controller disagree')
+        if self.controller.nominal_stiffness_n_per_m != \
+                self.compensator.nominal_stiffness_n_per_m:
+            raise ConfigError('nominal_stiffness_n_per_m', 'controller and compensator disagree')
+
+
+def default_config_dir() -> str:
+    """``config/`` of the source tree, else ``share/piezo_fp_control/config`` (installed)."""
+    here = os.path.dirname(os.path.abspath(__file__))
+    candidates = [os.path.join(os.path.dirname(here), 'config')]
+    try:
+        from ament_index_python.packages import get_package_share_directory
+        candidates.append(os.path.join(get_package_share_directory('piezo_fp_control'),
+                                       'config'))
+    except Exception:                         # not installed through ament: fine
+        pass
+    import sys
+    candidates.append(os.path.join(sys.prefix, 'share', 'piezo_fp_control', 'config'))
+    for path in candidates:
+        if os.path.isfile(os.path.join(path, 'nanocube_sim.yaml')):
+            return path
+    raise ConfigError('config', 'no config directory found; pass --config DIR')
+
+
+def load_config(paths: list[str] | None = None, overrides: Mapping[str, Any] | None = None
+                ) -> SimConfig:
+    """Read the params files (default: every ``*.yaml`` of the config directory)."""
+    if not paths:
+        cdir = default_config_dir()
+        paths = sorted(p for p in glob.glob(os.path.join(cdir, '*.yaml'))
+                       if not os.path.basename(p).startswith('pi_weights'))
+    nodes = load_params_files(paths)
+    for key, value in (overrides or {}).items():
+        node, _, name = key.partition(':')
+        nodes.setdefault(node, {})[name] = value
+    weights = {k: v for k, v in nodes.get('pi_compensator', {}).items() if k.startswith('pi.')}
+    cfg = SimConfig(
+        stage=build_settings(StageParams, nodes, 'nanocube_sim'),
+        controller=build_settings(ControllerParams, nodes, 'fp_controller'),
+        compensator=build_settings(CompensatorParams, nodes, 'pi_compensator'),
+        task=build_settings(TaskParams, nodes, 'cell_task'),
+        identify=build_settings(IdentifyParams, nodes, 'pi_identify'),
+        weights=weights or None,
+    )
+    cfg.validate()
+    return cfg
+
+
+def identification_excitation(p: IdentifyParams) -> tuple[np.ndarray, int]:
+    """Voltages: a descent from v_home... to v_min, then a decaying-amplitude sinusoid.
+
+    ``v(t) = v_c - A(t) cos(2 pi f t)``, ``v_c`` the middle of the drive range, ``A`` decaying
+    exponentially from the half range to ``final_amplitude_ratio`` of it, so that the data
+    hold the major loop and a nest of minor loops of every size. Returns the voltages of the
+    sinusoid part and the number of samples of the descent that precede it (not fitted).
+    """
+    dt = 1.0 / p.control_rate_hz
+    n = int(round(p.cycles / p.frequency_hz / dt))
+    t = np.arange(n) * dt
+    centre = 0.5 * (p.v_max_v + p.v_min_v)
+    half = 0.5 * (p.v_max_v - p.v_min_v)
+    decay = np.log(p.final_amplitude_ratio) / (t[-1] if t[-1] > 0 else 1.0)
+    v = centre - half * np.exp(decay * t) * np.cos(2 * np.pi * p.frequency_hz * t)
+    return np.clip(v, p.v_min_v, p.v_max_v), int(round(p.descent_s / dt))
+
+
+def run_identification(stage_params: StageParams, p: IdentifyParams,
+                       progress: Callable[[int, int], None] | None = None
+                       ) -> tuple[IdentificationResult, np.ndarray, np.ndarray]:
+    """Drive a stage without the object (the sample is mounted after identification) with
+    the excitation, record (voltage, measured position), fit a modified PI model."""
+    stage = Stage(dataclasses.replace(stage_params, object_enabled=False))
+    v_exc, n_desc = identification_excitation(p)
+    descent = np.linspace(stage_params.v_home_v, p.v_min_v, max(n_desc, 2))
+    stage.run_open_loop(descent)
+    y = np.empty(v_exc.size)
+    chunk = max(1, v_exc.size // 50)
+    for i in range(0, v_exc.size, chunk):
+        y[i:i + chunk] = stage.run_open_loop(v_exc[i:i + chunk])
+        if progress:
+            progress(min(i + chunk, v_exc.size), v_exc.size)
+    # Sensor sample k is the position after voltage k was held for one period.
+    first_max = int(np.argmax(v_exc >= p.v_max_v - 1e-9 * abs(p.v_max_v)))
+    result = identify(v_exc[first_max:], y[first_max:], p.v_min_v, p.v_max_v,
+                      p.n_play, p.n_deadzone, v0=float(v_exc[first_max]))
+    return result, v_exc, y
+
+
+def open_loop_check(model: ModifiedPI, stage_params: StageParams, duration_s: float = 6.0
+                    ) -> dict:
+    """Feedforward only, on a trajectory not used for fitting: max error in % of span.
+
+    The desired displacement wanders between 10 % and 90 % of the identified range with
+    reversals of several sizes. Compensated: ``v = H^-1(x_d)``. Uncompensated: the nominal
+    linear map of the datasheet (travel over drive range).
+    """
+    sp = dataclasses.replace(stage_params, object_enabled=False, position_noise_m=0.0)
+    dt = 1.0 / sp.control_rate_hz
+    t = np.arange(int(duration_s / dt)) * dt
+    descent = np.linspace(sp.v_home_v, sp.v_min_v, 500)
+    probe = Stage(sp)
+    probe.run_open_loop(descent)
+    lo_true = probe.x
+    model.reset(sp.v_min_v)
+    model.step(sp.v_max_v)
+    model.step(sp.v_home_v)
+    model.run(descent)
+    lo = model.run([sp.v_min_v])[0]
+    top = model.run(np.linspace(sp.v_min_v, sp.v_max_v, 200))[-1]
+    model.run(np.linspace(sp.v_max_v, sp.v_min_v, 200))
+    span = top - lo
+    shape = 0.5 - 0.5 * np.cos(2 * np.pi * 0.35 * t) * (0.75 + 0.25 * np.cos(2 * np.pi * 1.7 * t))
+    x_d = lo + span * (0.1 * (1 - np.exp(-t / 0.3)) + 0.8 * shape * (1 - np.exp(-t / 0.3)))
+    inv = model.inverse()
+    v_comp = inv.run(x_d)
+    out = {}
+    for name, volts in (('compensated', v_comp),
+                        ('uncompensated', sp.v_min_v + (x_d - lo_true) / (
+                            420e-6 / (sp.v_max_v - sp.v_min_v)))):
+        stage = Stage(sp)
+        stage.run_open_loop(descent)
+        stage.run_open_loop(np.linspace(sp.v_min_v, sp.v_max_v, 200))
+        stage.run_open_loop(np.linspace(sp.v_max_v, sp.v_min_v, 200))
+        x = np.array([stage.step(float(v)).true_position_m for v in volts])
+        err = x[:-1] - x_d[:-1]
+        out[f'{name}_max_pct'] = float(np.max(np.abs(err)) / span * 100)
+        out[f'{name}_rms_pct'] = float(np.sqrt(np.mean(err ** 2)) / span * 100)
+    return out
+
+
+def run_experiment(cfg: SimConfig, model: ModifiedPI,
+                   progress: Callable[[float, float], None] | None = None
+                   ) -> tuple[dict[str, np.ndarray], dict]:
+    """Run one cycle (after ``start_delay_s`` of holding still); returns (series, summary)."""
+    stage = Stage(cfg.stage)
+    comp = Compensator(model, cfg.compensator)
+    ctrl = FPController(cfg.controller)
+    task = CellTask(cfg.task)
+    dt = stage.dt
+    meas = stage.measure()
+    stage.tare_force()
+    meas = stage.measure()
+    ctrl.reset(meas.position_m)
+    tp = cfg.task
+    n_max = int((tp.start_delay_s + tp.settle_s + tp.approach_max_distance_m /
+                 tp.approach_speed_m_per_s + tp.loading_s + tp.contact_dwell_s + tp.hold_s
+                 + tp.unloading_s + tp.unload_timeout_s + 2 * tp.approach_max_distance_m /
+                 tp.retract_speed_m_per_s + tp.final_settle_s + 2.0) / dt)
+    rec = {name: np.empty(n_max) for name in SERIES_FIELDS}
+    cols = [rec[name] for name in SERIES_FIELDS]
+    mode = Mode.POSITION
+    t_switch = None
+    started = False
+    wall0 = time.perf_counter()
+    k = 0
+    report_every = max(1, int(0.25 / dt))
+    while k < n_max:
+        t = k * dt
+        if not started and t >= tp.start_delay_s:
+            task.start(t, meas.position_m)
+            started = True
+        phase = task.step(t, mode, meas.position_m, t_switch) if started else Phase.IDLE
+        out = ctrl.step(t, meas.position_m, meas.force_n, phase, task.position_segment,
+                        task.force_segment)
+        if out.switched:
+            t_switch = t
+        mode = out.mode
+        v = comp.step(out.effort_n)
+        row = (t, int(phase), int(mode), meas.true_position_m, meas.true_velocity_m_per_s,
+               meas.true_force_n, meas.position_m, meas.force_n, out.x_ref_m, out.v_ref_m_per_s,
+               out.f_ref_n, ctrl.observer.x, ctrl.observer.v, out.effort_n, v,
+               meas.hysteresis_m, out.s_p, out.s_f)
+        for col, value in zip(cols, row):
+            col[k] = value
+        k += 1
+        if phase is Phase.DONE:
+            break
+        meas = stage.step(v)
+        if progress and k % report_every == 0:
+            progress(t, n_max * dt)
+    wall = time.perf_counter() - wall0
+    series = {name: col[:k].copy() for name, col in rec.items()}
+    summary = compute_summary(series, cfg.controller.f_p2f_n, tp.desired_force_n, dt)
+    summary.update({
+        'sim_time_s': k * dt, 'wall_time_s': wall,
+        'realtime_factor': k * dt / wall if wall > 0 else float('inf'),
+        'voltage_clamps': comp.clamp_count,
+        'cycle_completed': bool(task.cycles_done >= 1),
+        'phase_events': [[float(tt), name] for tt, name in task.events],
+    })
+    return series, summary

@@ -1,0 +1,159 @@
+"""The five-phase cell-characterisation cycle (paper IV, Fig. 10) as a pure sequencer.
+
+approach (position control, constant velocity) -> loading (force control; the force is held
+at F_P2F for ``contact_dwell_s`` after the contact switch, then ramps smoothly to F_d) ->
+hold (F_d for ``hold_s``) -> unloading (smooth ramp down to ``unload_target_n``; the F2P
+switch happens on the way) -> retraction (position control, constant velocity, back to the
+start) -> done. If no contact is found within ``approach_max_distance_m`` the cycle aborts
+and retracts.
+
+The sequencer reacts to mode changes (the controller's switches) and hands out reference
+*segments* (see :mod:`.trajectory`), each anchored at the time of the event that started it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+from .config import check_range
+from .errors import ConfigError
+from .supervisor import Mode, Phase
+from .trajectory import ForceProfile, HoldPosition, Move, RetractPlan
+
+__all__ = ['TaskParams', 'CellTask']
+
+
+@dataclasses.dataclass(frozen=True)
+class TaskParams:
+    """Speeds, distances, forces and durations of one cycle (SI units)."""
+
+    start_delay_s: float = 0.5
+    settle_s: float = 0.1
+    approach_speed_m_per_s: float = 20e-6
+    approach_accel_m_per_s2: float = 1e-3
+    approach_max_distance_m: float = 100e-6
+    contact_dwell_s: float = 0.1
+    loading_s: float = 1.5
+    desired_force_n: float = 0.150
+    hold_s: float = 5.0
+    unloading_s: float = 1.5
+    unload_target_n: float = 0.0
+    unload_timeout_s: float = 2.0
+    retract_speed_m_per_s: float = 50e-6
+    retract_accel_m_per_s2: float = 2.5e-3
+    final_settle_s: float = 0.2
+    f_p2f_n: float = 0.015
+
+    def validate(self) -> None:
+        """Raise :class:`ConfigError` naming the first field out of range."""
+        for name in ('approach_speed_m_per_s', 'approach_accel_m_per_s2',
+                     'approach_max_distance_m', 'loading_s', 'desired_force_n', 'hold_s',
+                     'unloading_s', 'retract_speed_m_per_s', 'retract_accel_m_per_s2',
+                     'unload_timeout_s'):
+            check_range(name, getattr(self, name), 0.0, low_open=True)
+        for name in ('start_delay_s', 'settle_s', 'contact_dwell_s', 'final_settle_s'):
+            check_range(name, getattr(self, name), 0.0)
+        check_range('approach_speed_m_per_s', self.approach_speed_m_per_s, high=1e-3)
+        check_range('desired_force_n', self.desired_force_n, high=17.0)
+        check_range('unload_target_n', self.unload_target_n, 0.0, self.desired_force_n)
+        if self.desired_force_n <= self.f_p2f_n:
+            raise ConfigError('desired_force_n', f'must exceed f_p2f_n ({self.f_p2f_n:g} N)')
+
+
+class CellTask:
+    """Phase machine of one or more cycles; call :meth:`step` once per control sample."""
+
+    def __init__(self, params: TaskParams):
+        params.validate()
+        self.p = params
+        self.phase = Phase.IDLE
+        self.position_segment = None
+        self.force_segment = None
+        self.start_m = 0.0
+        self.t_phase = 0.0
+        self.cycles_done = 0
+        self._last_mode = Mode.POSITION
+        self.events: list[tuple[float, str]] = []
+        self._finish_at = 0.0
+
+    def start(self, t: float, position_m: float) -> None:
+        """Begin a cycle at time ``t`` from the measured position ``position_m``."""
+        p = self.p
+        self.start_m = position_m
+        self._last_mode = Mode.POSITION
+        self._enter(Phase.APPROACH, t)
+        self.position_segment = Move(t + p.settle_s, position_m,
+                                     position_m + p.approach_max_distance_m,
+                                     p.approach_speed_m_per_s, p.approach_accel_m_per_s2)
+        self.force_segment = ForceProfile(t, p.f_p2f_n, p.f_p2f_n)
+
+    def _enter(self, phase: Phase, t: float) -> None:
+        self.phase = phase
+        self.t_phase = t
+        self.events.append((t, phase.name))
+
+    def step(self, t: float, mode: Mode, position_m: float,
+             mode_changed_at: float | None = None) -> Phase:
+        """Advance the phase machine given the controller's mode; returns the phase.
+
+        ``position_m`` is the measured position; ``mode_changed_at`` the time of the
+        controller's last switch (the stamp of its ``mode`` message): segments started by a
+        switch are anchored there.
+        """
+        p = self.p
+        switched = mode is not self._last_mode
+        self._last_mode = mode
+        t_ev = t if mode_changed_at is None else mode_changed_at
+        ph = self.phase
+        if ph is Phase.APPROACH:
+            if switched and mode is Mode.FORCE:
+                self._enter(Phase.LOADING, t_ev)
+                self.force_segment = ForceProfile(t_ev, p.f_p2f_n, p.desired_force_n,
+                                                  p.contact_dwell_s, p.loading_s)
+            elif t >= self.position_segment.t0_s + self.position_segment.duration_s:
+                self._abort(t, position_m)
+        elif ph is Phase.LOADING:
+            if t >= self.force_segment.end_s:
+                self._enter(Phase.HOLD, self.force_segment.end_s)
+                self.force_segment = ForceProfile(self.t_phase, p.desired_force_n,
+                                                  p.desired_force_n)
+            elif switched:
+                self._abort(t, position_m)
+        elif ph is Phase.HOLD:
+            if t >= self.t_phase + p.hold_s:
+                self._enter(Phase.UNLOADING, self.t_phase + p.hold_s)
+                self.force_segment = ForceProfile(self.t_phase, p.desired_force_n,
+                                                  p.unload_target_n, 0.0, p.unloading_s)
+                self.position_segment = RetractPlan(self.start_m, p.retract_speed_m_per_s,
+                                                    p.retract_accel_m_per_s2)
+            elif switched:
+                self._abort(t, position_m)
+        elif ph is Phase.UNLOADING:
+            if switched and mode is Mode.POSITION:
+                self._enter(Phase.RETRACT, t_ev)
+                self._finish_at = t_ev + self._retract_time(position_m)
+            elif t >= self.force_segment.end_s + p.unload_timeout_s:
+                self._abort(t, position_m)
+        elif ph is Phase.RETRACT or ph is Phase.ABORT:
+            if t >= self._finish_at:
+                if ph is Phase.RETRACT:
+                    self.cycles_done += 1
+                self._enter(Phase.DONE, t)
+                self.position_segment = HoldPosition(self.start_m)
+        return self.phase
+
+    def _retract_time(self, position_m: float) -> float:
+        """Time for the retraction from ``position_m`` to the start, plus the final settle."""
+        p = self.p
+        move = Move(0.0, position_m, self.start_m, p.retract_speed_m_per_s,
+                    p.retract_accel_m_per_s2, start_at_speed=True)
+        return move.duration_s + p.final_settle_s
+
+    def _abort(self, t: float, position_m: float) -> None:
+        p = self.p
+        self._enter(Phase.ABORT, t)
+        self._finish_at = t + self._retract_time(position_m) + p.retract_speed_m_per_s / \
+            p.retract_accel_m_per_s2
+        self.position_segment = RetractPlan(self.start_m, p.retract_speed_m_per_s,
+                                            p.retract_accel_m_per_s2)
+        self.force_segment = ForceProfile(t, 0.0, 0.0)
