@@ -36,9 +36,9 @@ class CompensatorParams:
 class Compensator:
     """Streaming inverse-PI compensator with clamping and an optional slew-rate limit.
 
-    The inverse keeps its own memory. When the output is clamped, the memory is brought back
-    to the clamped voltage (the inverse is re-synchronised from the forward model), so the
-    compensator's idea of the actuator state never drifts from what was really applied.
+    The inverse keeps its own memory. When the output is clamped, the memory is rebuilt as if
+    the clamped voltage had been asked for, so the compensator's idea of the actuator state
+    never drifts from what was really applied.
     """
 
     def __init__(self, model: ModifiedPI, params: CompensatorParams):
@@ -70,10 +70,7 @@ class Compensator:
         if v < lo or v > hi:
             v = lo if v < lo else hi
             self.clamp_count += 1
-            self.model.step(v)
-            self.inverse.reset_from_state(self.model.state())
-        else:
-            self.model.step(v)
+            self.inverse.override_last(v)
         self.voltage = v
         return v
 

@@ -29,10 +29,12 @@ eq. 15 stays in (eq. 18 drops it). ``eta_4`` is the linear term that eq. 8 has a
 ``eta_1``; set it to 0 for the paper's form. On ``S_f = 0`` the stage obeys the target
 impedance ``M_c x'' + C_c x' = F_d - F_e`` exactly.
 
-Switching (III.C, III.D): in force mode the desired position converges to the actual one
-(first order, ``track_time_constant_s``) and the position integral is frozen, so V_P2F stays
-constant; on the switch back a cubic spline of duration ``spline_duration_s`` from the
-position and velocity at the switch joins the retraction trajectory (C1 reference). Each
+Switching (III.C, III.D): in force mode the desired position tracks the actual one (a
+critically damped tracker of time constant ``track_time_constant_s`` that starts from the
+position reference at the switch, so the reference never jumps) and the position integral is
+frozen, so V_P2F stays constant; on the switch back a cubic spline of duration
+``spline_duration_s`` from the reference position and velocity at the switch (= the actual
+ones, tracked) joins the retraction trajectory: the reference is C1 throughout. Each
 incoming law is initialised so that its first command equals the last command of the law it
 replaces (bumpless transfer: the position law's disturbance estimate is carried into the
 force law and back), so the voltage does not step at a switch.
@@ -79,7 +81,7 @@ class ControllerParams:
     observer_alpha_2: float = 1.0
     f_p2f_n: float = 0.015
     f_f2p_n: float = 0.017
-    debounce_samples: int = 2
+    debounce_samples: int = 1
     spline_duration_s: float = 0.05
     track_time_constant_s: float = 0.02
 
@@ -138,7 +140,7 @@ class HighGainObserver:
         return self.x, self.v
 
 
-@dataclasses.dataclass
+@dataclasses.dataclass(slots=True)
 class ControlOutput:
     """What the controller did at one sample (for commands, diagnostics and the record)."""
 
@@ -191,7 +193,6 @@ class FPController:
         self.x_sw = position_m
         self.v_sw = 0.0
         self.u_hold = 0.0
-        self.track_offset = 0.0
         self.spline: HermiteSpline | None = None
         self.retract = None
         self._segment = None
@@ -263,20 +264,19 @@ class FPController:
                 u_prev = base + self._robust_p(s_prev)
                 self.x_sw, self.v_sw, self.int_f = position_m, v_hat, 0.0
                 self.u_hold = u_prev - self._force_terms(position_m, v_hat, force_n, fd)
-                self.track_offset = xd - x_hat
+                self.x_ref, self.v_ref = xd, vd
             else:
                 self.int_f += (force_n - fd) * dt
-                self.track_offset *= math.exp(-dt / p.track_time_constant_s)
+                self._track(x_hat, v_hat)
             s_f = self._s_f(position_m, v_hat)
             u = self._force_terms(position_m, v_hat, force_n, fd) + self._robust_f(s_f) \
                 + self.u_hold
-            self.x_ref = x_hat + self.track_offset
-            self.v_ref = v_hat - self.track_offset / p.track_time_constant_s
         else:
             if switched:                                      # F2P: spline + hand over
                 u_prev = (self._force_terms(position_m, v_hat, force_n, fd)
                           + self._robust_f(self._s_f(position_m, v_hat)) + self.u_hold)
-                self._start_spline(t, x_hat, v_hat, position_segment)
+                self.x_ref += dt * self.v_ref
+                self._start_spline(t, self.x_ref, self.v_ref, position_segment)
                 xd, vd, ad = self._position_reference(t, position_segment)
                 e, ed, base = self._position_terms(position_m, v_hat, xd, vd, ad)
                 s_star = self._inverse_robust_p(u_prev - base)
@@ -290,6 +290,19 @@ class FPController:
             self.x_ref, self.v_ref = xd, vd
         self.last_u = u
         return ControlOutput(u, mode, switched, self.x_ref, self.v_ref, fd, s_p, s_f)
+
+    def _track(self, x_hat: float, v_hat: float) -> None:
+        """Force mode: the desired position follows the actual one.
+
+        A critically damped second-order tracker of the observer's position and velocity
+        (time constant ``track_time_constant_s``), integrated so that the reference stays
+        C1: it starts from the position reference at the P2F switch and, since it also
+        follows the velocity, it has no lag on a ramp; sensor noise is filtered out.
+        """
+        dt = self.dt
+        w = 1.0 / self.p.track_time_constant_s
+        self.x_ref += dt * self.v_ref
+        self.v_ref += dt * (w * w * (x_hat - self.x_ref) + 2.0 * w * (v_hat - self.v_ref))
 
     def _start_spline(self, t: float, x_hat: float, v_hat: float, segment) -> None:
         self._segment = segment

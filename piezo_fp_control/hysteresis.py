@@ -59,33 +59,59 @@ def play_operator(x: Sequence[float], r: float, z0: float | None = None) -> np.n
 
 
 class PlayBank:
-    """A bank of play operators with thresholds ``r`` sharing one input; streaming state."""
+    """A bank of play operators with thresholds ``r`` sharing one input; streaming state.
+
+    The per-sample path runs on plain Python floats (for a dozen operators that is about
+    twice as fast as NumPy calls); :meth:`run` is the vectorised path for whole sequences.
+    """
 
     def __init__(self, thresholds: Sequence[float], state: Sequence[float] | float = 0.0):
         self.r = np.asarray(thresholds, dtype=float)
         if self.r.ndim != 1 or np.any(self.r < 0) or not np.all(np.isfinite(self.r)):
             raise ValueError('thresholds must be a 1-D array of finite values >= 0')
-        self.z = np.broadcast_to(np.asarray(state, dtype=float), self.r.shape).copy()
+        self._r = self.r.tolist()
+        self._z: list[float] = []
+        self.set_state(state)
 
-    def step(self, x: float) -> np.ndarray:
-        """Advance with one input sample; returns the operator outputs (a view of the state)."""
-        z = self.z
-        np.minimum(x + self.r, z, out=z)
-        np.maximum(x - self.r, z, out=z)
-        return z
+    @property
+    def z(self) -> np.ndarray:
+        """Operator outputs (a copy)."""
+        return np.array(self._z)
+
+    def set_state(self, state: Sequence[float] | float) -> None:
+        """Set every operator's output (a scalar sets them all)."""
+        self._z = np.broadcast_to(np.asarray(state, dtype=float), self.r.shape).tolist()
+
+    def step(self, x: float, weights: Sequence[float] | None = None) -> float:
+        """Advance with one input sample; returns ``sum(weights * z)`` (0 without weights)."""
+        z = self._z
+        total = 0.0
+        for i, r in enumerate(self._r):
+            zi = z[i]
+            lo = x - r
+            if zi < lo:
+                zi = lo
+            else:
+                hi = x + r
+                if zi > hi:
+                    zi = hi
+            z[i] = zi
+            if weights is not None:
+                total += weights[i] * zi
+        return total
 
     def run(self, x: Sequence[float]) -> np.ndarray:
         """Outputs for a whole sequence, shape ``(len(x), n)``; the state advances."""
         x = np.asarray(x, dtype=float)
         out = np.empty((x.size, self.r.size))
         r = self.r
-        z = self.z
+        z = np.array(self._z)
         lo = x[:, None] - r
         hi = x[:, None] + r
         for k in range(x.size):
             z = np.maximum(lo[k], np.minimum(hi[k], z))
             out[k] = z
-        self.z = z.copy()
+        self._z = z.tolist()
         return out
 
 
@@ -168,7 +194,7 @@ class DeadZoneMap:
 
     def __call__(self, h):
         """Apply to a scalar or an array."""
-        if np.ndim(h) == 0:
+        if isinstance(h, float) or np.ndim(h) == 0:
             out = self._s0 * h
             for dk, dsk in zip(self._d_list, self._ds_list):
                 if h > dk:
@@ -214,18 +240,19 @@ class ModifiedPI:
         self.shape = shape
         self.bank = PlayBank(pi.thresholds[1:], v0)
         self.v = float(v0)
+        self._w0 = float(pi.weights[0])
+        self._w = pi.weights[1:].tolist()
 
     def reset(self, v0: float) -> None:
         """Relax every operator at ``v0``."""
-        self.bank.z[:] = v0
+        self.bank.set_state(v0)
         self.v = float(v0)
 
     def step(self, v: float) -> float:
         """Displacement for the next voltage sample (m)."""
-        z = self.bank.step(v)
-        self.v = float(v)
-        w = self.pi.weights
-        h = w[0] * v + float(w[1:] @ z) + self.pi.offset
+        v = float(v)
+        h = self._w0 * v + self.bank.step(v, self._w) + self.pi.offset
+        self.v = v
         return float(self.shape(h))
 
     def run(self, v: Sequence[float]) -> np.ndarray:
@@ -260,7 +287,7 @@ class InverseModifiedPI:
         self.inv = model.pi.inverse()
         self.bank = PlayBank(self.inv.thresholds[1:], 0.0)
         self._w0 = float(self.inv.weights[0])
-        self._w = self.inv.weights[1:].copy()
+        self._w = self.inv.weights[1:].tolist()
         self._offset = float(model.pi.offset)
         self.reset_from_state(model.state() if state is None else state)
 
@@ -268,7 +295,10 @@ class InverseModifiedPI:
         """Set the memory to match forward play states ``[v, z_1, ..., z_n]``."""
         zf = np.asarray(forward_state, dtype=float)
         zi = self.model_pi.inverse_state(zf)
-        self.bank.z[:] = zi[1:]
+        self.bank.set_state(zi[1:])
+        self._q = float(zi[0])
+        self._prev_z = list(self.bank._z)
+        self._prev_q = self._q
 
     def reset(self, v0: float) -> None:
         """Match a forward model relaxed at ``v0``."""
@@ -277,15 +307,34 @@ class InverseModifiedPI:
     def step(self, y: float) -> float:
         """Voltage that produces displacement ``y`` (m), given the history."""
         q = self.shape_inv(y) - self._offset
-        z = self.bank.step(q)
-        return self._w0 * q + float(self._w @ z)
+        self._prev_z = list(self.bank._z)
+        self._prev_q = self._q
+        self._q = q
+        return self._w0 * q + self.bank.step(q, self._w)
+
+    def forward_state(self, previous: bool = False) -> np.ndarray:
+        """Forward play states ``[v, z_1..z_n]`` equivalent to the memory (now or before the
+        last :meth:`step`): the inverse of the inverse is the forward model."""
+        q, z = (self._prev_q, self._prev_z) if previous else (self._q, self.bank.z)
+        return self.inv.inverse_state(np.concatenate([[q], z]))
+
+    def override_last(self, v: float) -> None:
+        """The last voltage was not applied as computed (clamped): rebuild the memory as if
+        the forward model had gone from its previous state to ``v`` instead."""
+        fs = self.forward_state(previous=True)
+        r = self.model_pi.thresholds[1:]
+        fs[1:] = np.maximum(v - r, np.minimum(v + r, fs[1:]))
+        fs[0] = v
+        self.reset_from_state(fs)
 
     def run(self, y: Sequence[float]) -> np.ndarray:
         """Voltages for a sequence of displacements; the state advances."""
         y = np.asarray(y, dtype=float)
         q = self.shape_inv(y) - self._offset
         z = self.bank.run(q)
-        return self._w0 * q + z @ self._w
+        if q.size:
+            self._q = float(q[-1])
+        return self._w0 * q + z @ self.inv.weights[1:]
 
 
 def default_thresholds(v_min: float, v_max: float, n: int) -> np.ndarray:

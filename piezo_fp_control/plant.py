@@ -175,7 +175,7 @@ class NoiseStream:
         return x
 
 
-@dataclasses.dataclass
+@dataclasses.dataclass(slots=True)
 class StageOutput:
     """One control sample of the stage: measurements and ground truth (SI units)."""
 
@@ -254,20 +254,23 @@ class Stage:
         """Integrate one control period with the drive force ``K H(v)`` held."""
         p = self.p
         x, xd = self.x, self.xd
+        if not p.object_enabled:
+            self.x, self.xd = self._advance(x, xd, self._free, drive)
+            return
         xc = p.object_position_m
-        contact_force_const = p.object_stiffness_n_per_m * xc
-        contact = p.object_enabled and self._in_contact(x, xd)
+        preload = p.object_stiffness_n_per_m * xc
+        contact = self._in_contact(x, xd)
         if contact:
-            nx, nxd = self._advance(x, xd, self._cont, drive + contact_force_const)
+            nx, nxd = self._advance(x, xd, self._cont, drive + preload)
+            same = self._in_contact(nx, nxd)
         else:
             nx, nxd = self._advance(x, xd, self._free, drive)
-        same = (not p.object_enabled) or (self._in_contact(nx, nxd) == contact
-                                          and (contact or nx < xc))
+            same = nx < xc
         if not same:
             # The regime changes inside the period: fixed physics sub-steps, each exact.
             for _ in range(self.n_sub):
                 if self._in_contact(x, xd):
-                    x, xd = self._advance(x, xd, self._cont_sub, drive + contact_force_const)
+                    x, xd = self._advance(x, xd, self._cont_sub, drive + preload)
                 else:
                     x, xd = self._advance(x, xd, self._free_sub, drive)
             nx, nxd = x, xd

@@ -229,8 +229,8 @@ def run_experiment(cfg: SimConfig, model: ModifiedPI,
                  tp.approach_speed_m_per_s + tp.loading_s + tp.contact_dwell_s + tp.hold_s
                  + tp.unloading_s + tp.unload_timeout_s + 2 * tp.approach_max_distance_m /
                  tp.retract_speed_m_per_s + tp.final_settle_s + 2.0) / dt)
-    rec = {name: np.empty(n_max) for name in SERIES_FIELDS}
-    cols = [rec[name] for name in SERIES_FIELDS]
+    rows = []
+    append = rows.append
     mode = Mode.POSITION
     t_switch = None
     started = False
@@ -253,8 +253,7 @@ def run_experiment(cfg: SimConfig, model: ModifiedPI,
                meas.true_force_n, meas.position_m, meas.force_n, out.x_ref_m, out.v_ref_m_per_s,
                out.f_ref_n, ctrl.observer.x, ctrl.observer.v, out.effort_n, v,
                meas.hysteresis_m, out.s_p, out.s_f)
-        for col, value in zip(cols, row):
-            col[k] = value
+        append(row)
         k += 1
         if phase is Phase.DONE:
             break
@@ -262,7 +261,8 @@ def run_experiment(cfg: SimConfig, model: ModifiedPI,
         if progress and k % report_every == 0:
             progress(t, n_max * dt)
     wall = time.perf_counter() - wall0
-    series = {name: col[:k].copy() for name, col in rec.items()}
+    table = np.array(rows, dtype=float)
+    series = {name: table[:, i].copy() for i, name in enumerate(SERIES_FIELDS)}
     summary = compute_summary(series, cfg.controller.f_p2f_n, tp.desired_force_n, dt)
     summary.update({
         'sim_time_s': k * dt, 'wall_time_s': wall,

@@ -1,0 +1,18 @@
+# The five-phase cell-characterisation cycle (paper IV, Fig. 10).
+cell_task:
+  ros__parameters:
+    start_delay_s: 0.5                 # hold still before the cycle (controller settles)
+    settle_s: 0.1
+    approach_speed_m_per_s: 20.0e-6
+    approach_accel_m_per_s2: 1.0e-3
+    approach_max_distance_m: 100.0e-6  # no contact within this: abort and retract
+    contact_dwell_s: 0.1               # hold F_P2F after contact before loading
+    loading_s: 1.5
+    desired_force_n: 0.150             # F_d (paper: 150 mN)
+    hold_s: 5.0                        # paper: 5 s
+    unloading_s: 1.5
+    unload_target_n: 0.0
+    unload_timeout_s: 2.0
+    retract_speed_m_per_s: 50.0e-6
+    retract_accel_m_per_s2: 2.5e-3
+    final_settle_s: 0.2

@@ -1,0 +1,26 @@
+# The switching sliding-mode controller (paper III). Nominal model 10-20 % off the plant.
+fp_controller:
+  ros__parameters:
+    nominal_mass_kg: 0.070             # plant 0.081 (-14 %)
+    nominal_damping_n_s_per_m: 30.0    # plant 25.5 (+18 %)
+    # Position SMC, eq. 7/11: S_p = e' + l1 e + l2 int(e) (double pole at 400 rad/s)
+    lambda_1_per_s: 800.0
+    lambda_2_per_s2: 160000.0
+    eta_1_n_s_per_m: 100.0
+    eta_2_n: 1.0
+    boundary_layer_1_m_per_s: 0.05
+    # Impedance force SMC (derived law, see control.py): M_c x'' + C_c x' = F_d - F_e
+    impedance_mass_kg: 0.125
+    impedance_damping_n_s_per_m: 100.0
+    eta_3_n: 1.0
+    eta_4_n_s_per_m: 100.0
+    boundary_layer_2_m_per_s: 0.05
+    # High-gain observer of the velocity
+    observer_epsilon_s: 0.003
+    observer_alpha_1: 2.0
+    observer_alpha_2: 1.0
+    # Switching criterion (paper III.C) and the switch-back spline (Fig. 6)
+    f_f2p_n: 0.017
+    debounce_samples: 1                # a 15 mN spike at 0 N is a 12-sigma event: no false trigger
+    spline_duration_s: 0.05
+    track_time_constant_s: 0.02

@@ -1,0 +1,191 @@
+"""``simulate``: the whole experiment in one process, no ROS needed.
+
+Identification (or weights from a file), the open-loop compensation check, then one
+five-phase cycle. Writes ``series.npz``, ``summary.json``, ``pi_weights.yaml`` and
+``identification.npz`` into ``--out``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+import time
+
+import numpy as np
+import yaml
+
+from .errors import ConfigError, IdentificationError
+from .hysteresis import load_weights, model_from_params, save_weights
+from .simulation import load_config, open_loop_check, run_experiment, run_identification
+
+__all__ = ['main', 'build_parser']
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The command line of ``simulate``."""
+    ap = argparse.ArgumentParser(
+        prog='simulate',
+        description='Run the force-position switching experiment in one process: identify '
+                    'the PI hysteresis model on the simulated stage, check the open-loop '
+                    'compensation, run approach / loading / hold / unloading / retraction, '
+                    'and write the figures.')
+    ap.add_argument('--out', default='out/sim', metavar='DIR',
+                    help='output directory for series.npz, summary.json, pi_weights.yaml '
+                         '(default: %(default)s)')
+    ap.add_argument('--params-file', action='append', default=[], metavar='YAML',
+                    help='ROS 2 params file(s) to use instead of the config directory; '
+                         'repeat for several (later ones override)')
+    ap.add_argument('--config', metavar='DIR',
+                    help='directory whose *.yaml params files are read (default: the '
+                         "package's config/)")
+    ap.add_argument('--weights', metavar='YAML',
+                    help='load identified PI weights from this params file instead of '
+                         'running the identification')
+    ap.add_argument('--seed', type=int, help='override the stage noise seed')
+    ap.add_argument('--set', action='append', default=[], metavar='NODE:NAME=VALUE',
+                    help='override one parameter, e.g. cell_task:hold_s=2.0 (YAML value)')
+    ap.add_argument('--no-progress', action='store_true',
+                    help='no progress bar (it is shown only on a terminal anyway)')
+    ap.add_argument('--quiet', action='store_true', help='print only errors')
+    return ap
+
+
+def _overrides(items: list[str], seed: int | None) -> dict:
+    out = {}
+    for item in items:
+        key, sep, value = item.partition('=')
+        if not sep or ':' not in key:
+            raise ConfigError('--set', f'expected NODE:NAME=VALUE, got {item!r}')
+        out[key] = yaml.safe_load(value)
+    if seed is not None:
+        out['nanocube_sim:seed'] = seed
+    return out
+
+
+class _Progress:
+    def __init__(self, enabled: bool, desc: str, total: float, unit: str):
+        self.bar = None
+        if enabled:
+            try:
+                from tqdm import tqdm
+                self.bar = tqdm(total=total, desc=desc, unit=unit, leave=False,
+                                bar_format='{desc}: {percentage:3.0f}%|{bar}| {n:.1f}/'
+                                           '{total:.1f} {unit}')
+            except ImportError:              # pragma: no cover - tqdm is a dependency
+                self.bar = None
+
+    def __call__(self, done: float, total: float) -> None:
+        if self.bar is not None:
+            self.bar.n = done
+            self.bar.refresh()
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+
+
+def _files(args) -> list[str] | None:
+    if args.params_file:
+        return args.params_file
+    if args.config:
+        import glob
+        files = sorted(p for p in glob.glob(os.path.join(args.config, '*.yaml'))
+                       if not os.path.basename(p).startswith('pi_weights'))
+        if not files:
+            raise ConfigError(args.config, 'no *.yaml params files there')
+        return files
+    return None
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point; returns the exit status."""
+    args = build_parser().parse_args(argv)
+    show = not args.no_progress and not args.quiet and sys.stderr.isatty()
+    say = (lambda *a: None) if args.quiet else print
+    try:
+        cfg = load_config(_files(args), _overrides(args.set, args.seed))
+        os.makedirs(args.out, exist_ok=True)
+        t0 = time.perf_counter()
+        fit = {}
+        if args.weights:
+            model = load_weights(args.weights, v0=cfg.stage.v_min_v)
+        elif cfg.weights:
+            model = model_from_params(cfg.weights, v0=cfg.stage.v_min_v)
+        else:
+            bar = _Progress(show, 'identification', 1.0, 'run')
+            result, v_id, y_id = run_identification(
+                cfg.stage, cfg.identify, lambda d, n: bar(d / n, 1.0))
+            bar.close()
+            model = result.model
+            fit = {'pi_fit_rms_pct': result.rms_pct, 'pi_fit_max_pct': result.max_pct,
+                   'pi_fit_classical_rms_pct': result.classical_rms_pct,
+                   'pi_fit_classical_max_pct': result.classical_max_pct}
+            save_weights(os.path.join(args.out, 'pi_weights.yaml'), model)
+            np.savez(os.path.join(args.out, 'identification.npz'), voltage_v=v_id,
+                     position_m=y_id)
+            say(f'PI identification: fit RMS {result.rms_pct:.3f} %, max '
+                f'{result.max_pct:.3f} % of span ({result.span_m * 1e6:.1f} um); classical '
+                f'PI alone: RMS {result.classical_rms_pct:.3f} %, max '
+                f'{result.classical_max_pct:.3f} %')
+        ol = open_loop_check(model, cfg.stage)
+        say(f'Open-loop tracking (unseen trajectory): compensated max '
+            f'{ol["compensated_max_pct"]:.2f} %, uncompensated max '
+            f'{ol["uncompensated_max_pct"]:.2f} % of span')
+        tp = cfg.task
+        bar = _Progress(show, 'experiment', 0.0, 'sim s')
+        if bar.bar is not None:
+            bar.bar.total = tp.start_delay_s + tp.settle_s + tp.hold_s + 8.0
+        series, summary = run_experiment(cfg, model, bar)
+        bar.close()
+        summary.update(fit)
+        summary.update({f'openloop_{k}': v for k, v in ol.items()})
+        summary['total_wall_time_s'] = time.perf_counter() - t0
+        np.savez(os.path.join(args.out, 'series.npz'), **series)
+        with open(os.path.join(args.out, 'summary.json'), 'w', encoding='utf-8') as handle:
+            json.dump(_clean(summary), handle, indent=2)
+        say(_table(summary))
+        say(f'wrote {args.out}/summary.json and series.npz')
+        return 0 if summary.get('cycle_completed') else 3
+    except (ConfigError, IdentificationError, OSError) as exc:
+        print(f'simulate: error: {exc}', file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print('simulate: interrupted', file=sys.stderr)
+        return 130
+
+
+def _clean(obj):
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    if isinstance(obj, dict):
+        return {k: _clean(v) for k, v in obj.items()}
+    if isinstance(obj, list):
+        return [_clean(v) for v in obj]
+    return obj
+
+
+def _table(s: dict) -> str:
+    rows = [
+        ('position error max (true)', s['position_error_max_m'] * 1e6, 'um', '<= 0.59'),
+        ('position error max (measured)', s['position_error_max_measured_m'] * 1e6, 'um', ''),
+        ('force error max in hold (true)', s['force_error_max_n'] * 1e3, 'mN', '<= 4.48'),
+        ('force error max (measured)', s['force_error_max_measured_n'] * 1e3, 'mN', ''),
+        ('contact overshoot', s['contact_overshoot_pct'], '%', '<= 7.9'),
+        ('force overshoot', s['force_overshoot_pct'], '%', ''),
+        ('mode switches', s['mode_switches'], '', '== 2'),
+        ('reference jump at switches', s['reference_jump_max_m'] * 1e9, 'nm', '< 1'),
+        ('voltage step at switches', s['voltage_step_at_switch_max_v'], 'V', ''),
+        ('voltage step elsewhere p99', s['voltage_step_elsewhere_p99_v'], 'V', ''),
+        ('sim time / wall time', s['realtime_factor'], 'x', '>= 20'),
+    ]
+    lines = [f'{"figure":34s} {"value":>10s} {"unit":4s}  paper bar']
+    for name, value, unit, bar in rows:
+        lines.append(f'{name:34s} {value:10.4g} {unit:4s}  {bar}')
+    return '\n'.join(lines)
+
+
+if __name__ == '__main__':
+    sys.exit(main())

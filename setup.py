@@ -1,0 +1,31 @@
+"""ament_python package piezo_fp_control."""
+
+from glob import glob
+
+from setuptools import find_packages, setup
+
+package_name = 'piezo_fp_control'
+
+setup(
+    name=package_name,
+    version='0.1.0',
+    packages=find_packages(exclude=['test']),
+    data_files=[
+        ('share/ament_index/resource_index/packages', ['resource/' + package_name]),
+        ('share/' + package_name, ['package.xml']),
+        ('share/' + package_name + '/config', glob('config/*.yaml')),
+    ],
+    install_requires=['setuptools', 'numpy', 'scipy', 'pyyaml', 'tqdm'],
+    zip_safe=True,
+    maintainer='piezo_fp_control developers',
+    maintainer_email='piezo-fp-control@example.org',
+    description='Smooth force-position switching control of a piezoelectric micropositioning '
+                'stage: PI hysteresis compensation, sliding-mode control, ROS 2 nodes.',
+    license='Apache-2.0',
+    extras_require={'test': ['pytest']},
+    entry_points={
+        'console_scripts': [
+            'simulate = piezo_fp_control.simulate_main:main',
+        ],
+    },
+)
