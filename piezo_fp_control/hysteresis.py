@@ -204,7 +204,7 @@ class DeadZoneMap:
         return self._s0 * h + np.maximum(h[..., None] - self.d, 0.0) @ self._ds
 
     def basis(self, h: np.ndarray) -> np.ndarray:
-        """d S / d s_k for every sample, shape ``(len(h), m + 1)`` (S is linear in the slopes)."""
+        """D S / d s_k for every sample, shape ``(len(h), m + 1)`` (S is linear in the slopes)."""
         h = np.asarray(h, dtype=float)
         ramps = np.concatenate([h[:, None], np.maximum(h[:, None] - self.d, 0.0)], axis=1)
         out = ramps.copy()
@@ -314,13 +314,15 @@ class InverseModifiedPI:
 
     def forward_state(self, previous: bool = False) -> np.ndarray:
         """Forward play states ``[v, z_1..z_n]`` equivalent to the memory (now or before the
-        last :meth:`step`): the inverse of the inverse is the forward model."""
+        last :meth:`step`): the inverse of the inverse is the forward model.
+        """
         q, z = (self._prev_q, self._prev_z) if previous else (self._q, self.bank.z)
         return self.inv.inverse_state(np.concatenate([[q], z]))
 
     def override_last(self, v: float) -> None:
         """The last voltage was not applied as computed (clamped): rebuild the memory as if
-        the forward model had gone from its previous state to ``v`` instead."""
+        the forward model had gone from its previous state to ``v`` instead.
+        """
         fs = self.forward_state(previous=True)
         r = self.model_pi.thresholds[1:]
         fs[1:] = np.maximum(v - r, np.minimum(v + r, fs[1:]))
@@ -397,8 +399,7 @@ def identify(v: Sequence[float], y: Sequence[float], v_min: float, v_max: float,
 
     h0 = phi @ theta_p
     if n_deadzone > 0:
-        d = np.quantile(h0, np.linspace(0, 1, n_deadzone + 2)[1:-1])
-        d = np.unique(d)
+        d = np.linspace(np.min(h0), np.max(h0), n_deadzone + 2)[1:-1]
     else:
         d = np.zeros(0)
     m = d.size

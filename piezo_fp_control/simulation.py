@@ -19,12 +19,12 @@ from typing import Any, Callable, Mapping
 
 import numpy as np
 
-from .compensator import Compensator, CompensatorParams, check_matching_rates
+from .compensator import check_matching_rates, Compensator, CompensatorParams
 from .config import build_settings, check_range, load_params_files
 from .control import ControllerParams, FPController
 from .errors import ConfigError
-from .hysteresis import IdentificationResult, ModifiedPI, identify, model_from_params
-from .metrics import SERIES_FIELDS, compute_summary
+from .hysteresis import IdentificationResult, identify, ModifiedPI
+from .metrics import compute_summary, SERIES_FIELDS
 from .plant import Stage, StageParams
 from .supervisor import Mode, Phase
 from .task import CellTask, TaskParams
@@ -39,7 +39,7 @@ class IdentifyParams:
 
     frequency_hz: float = 1.0
     cycles: int = 10
-    final_amplitude_ratio: float = 0.1
+    final_amplitude_ratio: float = 0.5
     n_play: int = 12
     n_deadzone: int = 6
     descent_s: float = 0.5
@@ -151,7 +151,8 @@ def run_identification(stage_params: StageParams, p: IdentifyParams,
                        progress: Callable[[int, int], None] | None = None
                        ) -> tuple[IdentificationResult, np.ndarray, np.ndarray]:
     """Drive a stage without the object (the sample is mounted after identification) with
-    the excitation, record (voltage, measured position), fit a modified PI model."""
+    the excitation, record (voltage, measured position), fit a modified PI model.
+    """
     stage = Stage(dataclasses.replace(stage_params, object_enabled=False))
     v_exc, n_desc = identification_excitation(p)
     descent = np.linspace(stage_params.v_home_v, p.v_min_v, max(n_desc, 2))

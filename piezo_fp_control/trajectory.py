@@ -108,7 +108,8 @@ class RetractPlan:
         return Move(t0_s, start_m, self.end_m, self.speed_m_per_s, self.accel_m_per_s2,
                     start_at_speed=True)
 
-    def evaluate(self, t: float) -> tuple[float, float, float]:  # pragma: no cover - guard
+    def evaluate(self, t: float) -> tuple[float, float, float]:
+        """Not defined before :meth:`anchor`: raises ``RuntimeError``."""
         raise RuntimeError('a RetractPlan must be anchored before it is evaluated')
 
 
