@@ -26,7 +26,7 @@ import numpy as np
 
 from .supervisor import Mode, Phase
 
-__all__ = ['SERIES_FIELDS', 'compute_summary']
+__all__ = ['SERIES_FIELDS', 'compute_summary', 'phase_series']
 
 #: Channels of a run's time series, in ``series.npz`` and in the recorder.
 SERIES_FIELDS = (
@@ -34,6 +34,19 @@ SERIES_FIELDS = (
     'x_ref_m', 'v_ref_m_per_s', 'f_ref_n', 'x_hat_m', 'v_hat_m_per_s', 'effort_n',
     'voltage_v', 'hysteresis_m', 's_p', 's_f',
 )
+
+
+def phase_series(t: np.ndarray, events: list) -> np.ndarray:
+    """Phase of every sample from the phase events ``[(start time, name), ...]``.
+
+    Labelling by the events' stamps, not by when a node heard of them, makes the label of a
+    sample the same in the in-process and the distributed run.
+    """
+    t = np.asarray(t, dtype=float)
+    out = np.full(t.size, float(Phase.IDLE))
+    for start, name in sorted(events, key=lambda e: e[0]):
+        out[t >= start - 1e-9] = float(Phase[name])
+    return out
 
 
 def compute_summary(s: Mapping[str, np.ndarray], f_p2f_n: float, f_d_n: float,

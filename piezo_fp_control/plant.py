@@ -214,9 +214,10 @@ class Stage:
         self._cont = _discretize(m, c + ce, k + ke, self.dt)
         self._cont_sub = _discretize(m, c + ce, k + ke, self.dt_phys)
         self.hyst = BoucWen(params)
-        seeds = np.random.SeedSequence(params.seed).spawn(2)
+        seeds = np.random.SeedSequence(params.seed).spawn(3)
         self._pos_noise = NoiseStream(seeds[0])
         self._force_noise = NoiseStream(seeds[1])
+        self._tare_seed = seeds[2]
         self.force_offset_n = 0.0
         self.reset()
 
@@ -310,12 +311,20 @@ class Stage:
         """Zero the force sensor as an F/T driver does: average ``n_samples`` readings at rest.
 
         Refused (``ValueError``) while the tip touches the object. Returns the new offset (N).
+        The averaged readings draw their noise from a stream of their own, restarted at each
+        tare, so a tare's result does not depend on when it happens nor disturbs the noise of
+        the measurements (runs stay reproducible whenever the sequencer asks for it).
         """
         if self.contact_force(self.x, self.xd) > 0.0:
             raise ValueError('cannot tare the force sensor while in contact')
+        main_stream = self._force_noise
+        self._force_noise = NoiseStream(self._tare_seed)
         total = 0.0
-        for _ in range(n_samples):
-            total += self._raw_force(0.0)
+        try:
+            for _ in range(n_samples):
+                total += self._raw_force(0.0)
+        finally:
+            self._force_noise = main_stream
         self.force_offset_n = total / n_samples
         return self.force_offset_n
 

@@ -24,7 +24,7 @@ from .config import build_settings, check_range, load_params_files
 from .control import ControllerParams, FPController
 from .errors import ConfigError
 from .hysteresis import IdentificationResult, identify, ModifiedPI
-from .metrics import compute_summary, SERIES_FIELDS
+from .metrics import compute_summary, phase_series, SERIES_FIELDS
 from .plant import Stage, StageParams
 from .supervisor import Mode, Phase
 from .task import CellTask, TaskParams
@@ -221,10 +221,10 @@ def run_experiment(cfg: SimConfig, model: ModifiedPI,
     ctrl = FPController(cfg.controller)
     task = CellTask(cfg.task)
     dt = stage.dt
-    meas = stage.measure()
     stage.tare_force()
     meas = stage.measure()
     ctrl.reset(meas.position_m)
+    home = meas.position_m
     tp = cfg.task
     n_max = int((tp.start_delay_s + tp.settle_s + tp.approach_max_distance_m /
                  tp.approach_speed_m_per_s + tp.loading_s + tp.contact_dwell_s + tp.hold_s
@@ -233,28 +233,27 @@ def run_experiment(cfg: SimConfig, model: ModifiedPI,
     rows = []
     append = rows.append
     mode = Mode.POSITION
-    t_switch = None
+    t_switch = x_switch = None
     started = False
     wall0 = time.perf_counter()
     k = 0
     report_every = max(1, int(0.25 / dt))
     while k < n_max:
         t = k * dt
-        if not started and t >= tp.start_delay_s:
-            task.start(t, meas.position_m)
+        if not started and t >= tp.start_delay_s - 1e-9:
+            task.start(t, home)
             started = True
-        phase = task.step(t, mode, meas.position_m, t_switch) if started else Phase.IDLE
+        phase = task.step(t, mode, t_switch, x_switch) if started else Phase.IDLE
         out = ctrl.step(t, meas.position_m, meas.force_n, phase, task.position_segment,
                         task.force_segment)
         if out.switched:
-            t_switch = t
+            t_switch, x_switch = t, meas.position_m
         mode = out.mode
         v = comp.step(out.effort_n)
-        row = (t, int(phase), int(mode), meas.true_position_m, meas.true_velocity_m_per_s,
-               meas.true_force_n, meas.position_m, meas.force_n, out.x_ref_m, out.v_ref_m_per_s,
-               out.f_ref_n, ctrl.observer.x, ctrl.observer.v, out.effort_n, v,
-               meas.hysteresis_m, out.s_p, out.s_f)
-        append(row)
+        append((t, int(phase), int(mode), meas.true_position_m, meas.true_velocity_m_per_s,
+                meas.true_force_n, meas.position_m, meas.force_n, out.x_ref_m, out.v_ref_m_per_s,
+                out.f_ref_n, ctrl.observer.x, ctrl.observer.v, out.effort_n, v,
+                meas.hysteresis_m, out.s_p, out.s_f))
         k += 1
         if phase is Phase.DONE:
             break
@@ -264,6 +263,7 @@ def run_experiment(cfg: SimConfig, model: ModifiedPI,
     wall = time.perf_counter() - wall0
     table = np.array(rows, dtype=float)
     series = {name: table[:, i].copy() for i, name in enumerate(SERIES_FIELDS)}
+    series['phase'] = phase_series(series['t_s'], task.events)
     summary = compute_summary(series, cfg.controller.f_p2f_n, tp.desired_force_n, dt)
     summary.update({
         'sim_time_s': k * dt, 'wall_time_s': wall,

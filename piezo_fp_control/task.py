@@ -92,13 +92,20 @@ class CellTask:
         self.t_phase = t
         self.events.append((t, phase.name))
 
-    def step(self, t: float, mode: Mode, position_m: float,
-             mode_changed_at: float | None = None) -> Phase:
+    def step(self, t: float, mode: Mode, mode_changed_at: float | None = None,
+             position_at_change: float | None = None) -> Phase:
         """Advance the phase machine given the controller's mode; returns the phase.
 
-        ``position_m`` is the measured position; ``mode_changed_at`` the time of the
-        controller's last switch (the stamp of its ``mode`` message): segments started by a
-        switch are anchored there.
+        ``mode_changed_at`` is the time of the controller's last switch (the stamp of its
+        ``mode`` message) and ``position_at_change`` the measured position at that sample:
+        whatever is started by a switch is anchored there, so the plan does not depend on
+        when the sequencer heard of the switch.
+
+        Each new segment agrees with the one it replaces until well after it is issued (the
+        force stays at F_P2F for ``contact_dwell_s`` after contact; the unloading ramp is
+        issued with the hold, the retraction plan too), so a segment that reaches the
+        controller a few samples late changes nothing: the distributed run reproduces the
+        in-process one.
         """
         p = self.p
         switched = mode is not self._last_mode
@@ -111,29 +118,28 @@ class CellTask:
                 self.force_segment = ForceProfile(t_ev, p.f_p2f_n, p.desired_force_n,
                                                   p.contact_dwell_s, p.loading_s)
             elif t >= self.position_segment.t0_s + self.position_segment.duration_s:
-                self._abort(t, position_m)
+                self._abort(t, self.position_segment.end_m)
         elif ph is Phase.LOADING:
             if t >= self.force_segment.end_s:
                 self._enter(Phase.HOLD, self.force_segment.end_s)
                 self.force_segment = ForceProfile(self.t_phase, p.desired_force_n,
-                                                  p.desired_force_n)
-            elif switched:
-                self._abort(t, position_m)
-        elif ph is Phase.HOLD:
-            if t >= self.t_phase + p.hold_s:
-                self._enter(Phase.UNLOADING, self.t_phase + p.hold_s)
-                self.force_segment = ForceProfile(self.t_phase, p.desired_force_n,
-                                                  p.unload_target_n, 0.0, p.unloading_s)
+                                                  p.unload_target_n, p.hold_s, p.unloading_s)
                 self.position_segment = RetractPlan(self.start_m, p.retract_speed_m_per_s,
                                                     p.retract_accel_m_per_s2)
             elif switched:
-                self._abort(t, position_m)
+                self._abort(t, position_at_change)
+        elif ph is Phase.HOLD:
+            if t >= self.t_phase + p.hold_s:
+                self._enter(Phase.UNLOADING, self.t_phase + p.hold_s)
+            elif switched:
+                self._abort(t, position_at_change)
         elif ph is Phase.UNLOADING:
             if switched and mode is Mode.POSITION:
                 self._enter(Phase.RETRACT, t_ev)
-                self._finish_at = t_ev + self._retract_time(position_m)
+                x = self.start_m if position_at_change is None else position_at_change
+                self._finish_at = t_ev + self._retract_time(x)
             elif t >= self.force_segment.end_s + p.unload_timeout_s:
-                self._abort(t, position_m)
+                self._abort(t, position_at_change)
         elif ph is Phase.RETRACT or ph is Phase.ABORT:
             if t >= self._finish_at:
                 if ph is Phase.RETRACT:
@@ -149,10 +155,11 @@ class CellTask:
                     p.retract_accel_m_per_s2, start_at_speed=True)
         return move.duration_s + p.final_settle_s
 
-    def _abort(self, t: float, position_m: float) -> None:
+    def _abort(self, t: float, position_m: float | None) -> None:
         p = self.p
         self._enter(Phase.ABORT, t)
-        self._finish_at = t + self._retract_time(position_m) + p.retract_speed_m_per_s / \
+        x = self.start_m + p.approach_max_distance_m if position_m is None else position_m
+        self._finish_at = t + self._retract_time(x) + p.retract_speed_m_per_s / \
             p.retract_accel_m_per_s2
         self.position_segment = RetractPlan(self.start_m, p.retract_speed_m_per_s,
                                             p.retract_accel_m_per_s2)
