@@ -26,6 +26,12 @@ setup(
     entry_points={
         'console_scripts': [
             'simulate = piezo_fp_control.simulate_main:main',
+            'nanocube_sim = piezo_fp_control.ros.stage_node:main',
+            'pi_compensator = piezo_fp_control.ros.compensator_node:main',
+            'fp_controller = piezo_fp_control.ros.controller_node:main',
+            'cell_task = piezo_fp_control.ros.task_node:main',
+            'pi_identify = piezo_fp_control.ros.identify_node:main',
+            'run_monitor = piezo_fp_control.ros.monitor_node:main',
         ],
     },
 )

@@ -24,3 +24,7 @@ fp_controller:
     debounce_samples: 1                # a 15 mN spike at 0 N is a 12-sigma event: no false trigger
     spline_duration_s: 0.05
     track_time_constant_s: 0.02
+    # Safety: a measured force above this leaves force mode and retracts
+    force_limit_n: 1.0
+    safety_retract_m: 50.0e-6
+    safety_retract_speed_m_per_s: 100.0e-6

@@ -84,6 +84,9 @@ class ControllerParams:
     debounce_samples: int = 1
     spline_duration_s: float = 0.05
     track_time_constant_s: float = 0.02
+    force_limit_n: float = 1.0
+    safety_retract_m: float = 50e-6
+    safety_retract_speed_m_per_s: float = 100e-6
 
     def validate(self) -> None:
         """Raise :class:`ConfigError` naming the first inconsistent field."""
@@ -92,7 +95,8 @@ class ControllerParams:
                     'impedance_mass_kg', 'impedance_damping_n_s_per_m',
                     'boundary_layer_2_m_per_s', 'observer_epsilon_s', 'observer_alpha_1',
                     'observer_alpha_2', 'f_p2f_n', 'f_f2p_n', 'spline_duration_s',
-                    'track_time_constant_s']
+                    'track_time_constant_s', 'force_limit_n', 'safety_retract_m',
+                    'safety_retract_speed_m_per_s']
         for name in positive:
             check_range(name, getattr(self, name), 0.0, low_open=True)
         for name in ('nominal_damping_n_s_per_m', 'eta_1_n_s_per_m', 'eta_2_n', 'eta_3_n',
@@ -108,8 +112,10 @@ class ControllerParams:
                               f'{g1:.3g}, {g2:.3g}): increase epsilon or the control rate')
         if self.spline_duration_s < 2 * dt:
             raise ConfigError('spline_duration_s', f'must be >= 2 control periods ({2 * dt:g} s)')
-        if self.f_f2p_n >= 0.5 and self.f_f2p_n > 10 * self.f_p2f_n:
-            raise ConfigError('f_f2p_n', 'implausibly far above f_p2f_n')
+        if self.f_f2p_n > 10 * self.f_p2f_n:
+            raise ConfigError('f_f2p_n', f'implausibly far above f_p2f_n ({self.f_p2f_n:g} N)')
+        if self.force_limit_n <= max(self.f_p2f_n, self.f_f2p_n):
+            raise ConfigError('force_limit_n', 'must exceed both switching thresholds')
 
 
 class HighGainObserver:
@@ -196,6 +202,12 @@ class FPController:
         self.spline: HermiteSpline | None = None
         self.retract = None
         self._segment = None
+        self._segment_seen = None
+        self.tripped = False
+        self.trips = 0
+        self._trip_source = None
+        self._safety_move = None
+        self.last_trip = None
         self.last_u = self.p.nominal_stiffness_n_per_m * position_m
         self.x_ref = position_m
         self.v_ref = 0.0
@@ -251,7 +263,17 @@ class FPController:
         """One control sample: measurements in, control effort ``u`` (N) out."""
         p = self.p
         dt = self.dt
+        if not self.tripped:
+            self._segment_seen = position_segment
         x_hat, v_hat = self.observer.update(position_m)
+        if force_n > p.force_limit_n and not self.tripped:
+            self._trip(t, x_hat, force_n)
+            phase = Phase.ABORT                  # leaves force mode at once, bumplessly
+        if self.tripped:
+            if position_segment is not self._trip_source:
+                self.tripped = False             # a new plan from the task takes over
+            else:
+                position_segment = self._safety_move
         switched = self.supervisor.update(phase, force_n)
         mode = self.supervisor.mode
         fd = force_segment.evaluate(t)[0] if force_segment is not None else 0.0
@@ -290,6 +312,17 @@ class FPController:
             self.x_ref, self.v_ref = xd, vd
         self.last_u = u
         return ControlOutput(u, mode, switched, self.x_ref, self.v_ref, fd, s_p, s_f)
+
+    def _trip(self, t: float, x_hat: float, force_n: float) -> None:
+        """Force above ``force_limit_n``: retract by ``safety_retract_m`` in position mode."""
+        p = self.p
+        self.tripped = True
+        self.trips += 1
+        self._trip_source = self._segment_seen
+        self._safety_move = RetractPlan(x_hat - p.safety_retract_m,
+                                        p.safety_retract_speed_m_per_s,
+                                        10 * p.safety_retract_speed_m_per_s)
+        self.last_trip = (t, force_n)
 
     def _track(self, x_hat: float, v_hat: float) -> None:
         """Force mode: the desired position follows the actual one.

@@ -232,6 +232,15 @@ class Stage:
         self.voltage = self.p.v_home_v
         return self.measure()
 
+    def begin(self, tare: bool = True) -> StageOutput:
+        """Start a run: tare the force sensor (if asked) and read the first sample.
+
+        Every run, in-process or on DDS, starts with this call, so both see the same noise.
+        """
+        if tare:
+            self.tare_force()
+        return self.measure()
+
     def contact_force(self, x: float, xd: float) -> float:
         """Force of the object on the tip (N, >= 0: it only pushes)."""
         p = self.p

@@ -30,7 +30,8 @@ from .supervisor import Mode, Phase
 from .task import CellTask, TaskParams
 
 __all__ = ['IdentifyParams', 'SimConfig', 'load_config', 'identification_excitation',
-           'run_identification', 'open_loop_check', 'run_experiment', 'default_config_dir']
+           'run_identification', 'open_loop_check', 'run_experiment', 'default_config_dir',
+           'identification_sequence', 'fit_identification']
 
 
 @dataclasses.dataclass(frozen=True)
@@ -147,27 +148,42 @@ def identification_excitation(p: IdentifyParams) -> tuple[np.ndarray, int]:
     return np.clip(v, p.v_min_v, p.v_max_v), int(round(p.descent_s / dt))
 
 
+def identification_sequence(stage_params: StageParams, p: IdentifyParams
+                            ) -> tuple[np.ndarray, int]:
+    """The whole voltage sequence of an identification run, one value per control sample:
+    a ramp from the home voltage down to v_min, then the excitation. Returns it with the
+    index of the first sample that is fitted (the first time the excitation reaches v_max:
+    from there the play operators' memory no longer depends on the state before).
+    """
+    v_exc, n_desc = identification_excitation(p)
+    descent = np.linspace(stage_params.v_home_v, p.v_min_v, max(n_desc, 2))
+    first_max = int(np.argmax(v_exc >= p.v_max_v - 1e-9 * abs(p.v_max_v)))
+    return np.concatenate([descent, v_exc]), descent.size + first_max
+
+
+def fit_identification(voltages: np.ndarray, positions: np.ndarray, first: int,
+                       p: IdentifyParams) -> IdentificationResult:
+    """Fit the model on ``positions[i]``, the measurement after ``voltages[i]`` was held."""
+    return identify(voltages[first:], positions[first:], p.v_min_v, p.v_max_v,
+                    p.n_play, p.n_deadzone, v0=float(voltages[first]))
+
+
 def run_identification(stage_params: StageParams, p: IdentifyParams,
                        progress: Callable[[int, int], None] | None = None
                        ) -> tuple[IdentificationResult, np.ndarray, np.ndarray]:
     """Drive a stage without the object (the sample is mounted after identification) with
-    the excitation, record (voltage, measured position), fit a modified PI model.
+    the identification sequence, record the measured positions, fit a modified PI model.
     """
     stage = Stage(dataclasses.replace(stage_params, object_enabled=False))
-    v_exc, n_desc = identification_excitation(p)
-    descent = np.linspace(stage_params.v_home_v, p.v_min_v, max(n_desc, 2))
-    stage.run_open_loop(descent)
-    y = np.empty(v_exc.size)
-    chunk = max(1, v_exc.size // 50)
-    for i in range(0, v_exc.size, chunk):
-        y[i:i + chunk] = stage.run_open_loop(v_exc[i:i + chunk])
+    seq, first = identification_sequence(stage_params, p)
+    stage.begin(tare=False)
+    y = np.empty(seq.size)
+    chunk = max(1, seq.size // 50)
+    for i in range(0, seq.size, chunk):
+        y[i:i + chunk] = stage.run_open_loop(seq[i:i + chunk])
         if progress:
-            progress(min(i + chunk, v_exc.size), v_exc.size)
-    # Sensor sample k is the position after voltage k was held for one period.
-    first_max = int(np.argmax(v_exc >= p.v_max_v - 1e-9 * abs(p.v_max_v)))
-    result = identify(v_exc[first_max:], y[first_max:], p.v_min_v, p.v_max_v,
-                      p.n_play, p.n_deadzone, v0=float(v_exc[first_max]))
-    return result, v_exc, y
+            progress(min(i + chunk, seq.size), seq.size)
+    return fit_identification(seq, y, first, p), seq, y
 
 
 def open_loop_check(model: ModifiedPI, stage_params: StageParams, duration_s: float = 6.0
@@ -221,8 +237,7 @@ def run_experiment(cfg: SimConfig, model: ModifiedPI,
     ctrl = FPController(cfg.controller)
     task = CellTask(cfg.task)
     dt = stage.dt
-    stage.tare_force()
-    meas = stage.measure()
+    meas = stage.begin(tare=True)
     ctrl.reset(meas.position_m)
     home = meas.position_m
     tp = cfg.task

@@ -68,7 +68,7 @@ class CellTask:
         self.p = params
         self.phase = Phase.IDLE
         self.position_segment = None
-        self.force_segment = None
+        self.force_segment = ForceProfile(0.0, params.f_p2f_n, params.f_p2f_n)
         self.start_m = 0.0
         self.t_phase = 0.0
         self.cycles_done = 0

@@ -1,0 +1,226 @@
+"""What every node shares: QoS profiles, settings <-> parameters, the main() runner."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import sys
+from typing import Any, Callable, Iterable
+
+from rcl_interfaces.msg import (
+    FloatingPointRange,
+    IntegerRange,
+    ParameterDescriptor,
+    SetParametersResult,
+)
+import rclpy
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+from ..config import load_params_files
+from ..errors import ConfigError
+from ..schema import spec_for
+
+__all__ = ['SAMPLE_QOS', 'LATCHED_QOS', 'SettingsBinding', 'run_nodes', 'make_executor',
+           'declare_extra', 'NodeExit']
+
+#: Per-sample streams of the loop: reliable, deep enough that nothing is lost in lockstep.
+SAMPLE_QOS = QoSProfile(reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST,
+                        depth=1000, durability=DurabilityPolicy.VOLATILE)
+#: Status and plans: the last value is kept for late joiners (``mode``, ``phase``, segments).
+LATCHED_QOS = QoSProfile(reliability=ReliabilityPolicy.RELIABLE,
+                         history=HistoryPolicy.KEEP_LAST, depth=1,
+                         durability=DurabilityPolicy.TRANSIENT_LOCAL)
+#: Diagnostics, as ``/diagnostics`` publishers usually are.
+DIAG_QOS = QoSProfile(reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST,
+                      depth=10)
+
+
+class NodeExit(Exception):
+    """Raised by a node to end the process with ``code`` (after a clear one-line message)."""
+
+    def __init__(self, code: int, message: str = '') -> None:
+        super().__init__(message)
+        self.code = code
+
+
+def _descriptor(name: str, spec, kind: type) -> ParameterDescriptor:
+    d = ParameterDescriptor(description=spec.description, read_only=spec.read_only)
+    if kind is float and spec.low is not None:
+        d.floating_point_range = [FloatingPointRange(from_value=float(spec.low),
+                                                     to_value=float(spec.high), step=0.0)]
+    elif kind is int and spec.low is not None:
+        d.integer_range = [IntegerRange(from_value=int(spec.low), to_value=int(spec.high),
+                                        step=1)]
+    return d
+
+
+def _kind(field: dataclasses.Field) -> type:
+    name = field.type if isinstance(field.type, str) else field.type.__name__
+    return {'float': float, 'int': int, 'bool': bool, 'str': str}[name]
+
+
+def _fail_declare(node: Node, name: str, exc: Exception) -> NodeExit:
+    text = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+    return NodeExit(2, f'{node.get_name()}: bad parameter {name}: {text}')
+
+
+class SettingsBinding:
+    """Declares every field of a settings dataclass as a ROS parameter, and keeps a validated
+    snapshot that live ``set_parameters`` calls replace atomically (or refuse with a reason).
+
+    Parameters
+    ----------
+    node : Node
+    cls : type
+        Frozen settings dataclass with ``validate()``.
+    live : iterable of str or None
+        Fields that may change at run time (the others are read-only); None: all.
+    defaults : dataclass instance, optional
+    on_change : callable, optional
+        Called with the new snapshot after it was accepted.
+    check : callable, optional
+        Extra check of a candidate snapshot; raises :class:`ConfigError` to refuse.
+    """
+
+    def __init__(self, node: Node, cls: type, live: Iterable[str] | None = None,
+                 defaults: Any = None, on_change: Callable[[Any], None] | None = None,
+                 check: Callable[[Any], None] | None = None) -> None:
+        self.node = node
+        self.cls = cls
+        self.fields = {f.name: f for f in dataclasses.fields(cls)}
+        self.live = set(self.fields) if live is None else set(live)
+        self.on_change = on_change
+        self.check = check
+        base = defaults if defaults is not None else cls()
+        values = {}
+        for name, field in self.fields.items():
+            kind = _kind(field)
+            spec = spec_for(cls, name, live=name in self.live)
+            try:
+                node.declare_parameter(name, getattr(base, name),
+                                       _descriptor(name, spec, kind))
+            except Exception as exc:          # wrong type or range in the params file
+                raise _fail_declare(node, name, exc) from None
+            values[name] = node.get_parameter(name).value
+        try:
+            value = cls(**values)
+            value.validate()
+            if check:
+                check(value)
+        except ConfigError as exc:
+            raise NodeExit(2, f'{node.get_name()}: bad parameter {exc}') from None
+        self.value = value
+        node.add_on_set_parameters_callback(self._on_set)
+
+    def _on_set(self, params) -> SetParametersResult:
+        changes = {p.name: p.value for p in params if p.name in self.fields}
+        if not changes:
+            return SetParametersResult(successful=True)
+        for name, value in changes.items():
+            if name not in self.live:
+                return SetParametersResult(successful=False,
+                                           reason=f'{name} cannot change while running')
+            if isinstance(value, float) and not math.isfinite(value):
+                return SetParametersResult(successful=False, reason=f'{name} must be finite')
+        try:
+            candidate = dataclasses.replace(self.value, **changes)
+            candidate.validate()
+            if self.check:
+                self.check(candidate)
+        except (ConfigError, TypeError, ValueError) as exc:
+            return SetParametersResult(successful=False, reason=str(exc))
+        self.value = candidate
+        if self.on_change:
+            self.on_change(candidate)
+        return SetParametersResult(successful=True)
+
+
+def declare_extra(node: Node, name: str, default: Any, description: str,
+                  low: float | None = None, high: float | None = None,
+                  read_only: bool = True, choices: Iterable[str] | None = None) -> Any:
+    """Declare one node-only parameter with a descriptor; returns its value (checked)."""
+    d = ParameterDescriptor(description=description, read_only=read_only)
+    if isinstance(default, float) and low is not None:
+        d.floating_point_range = [FloatingPointRange(from_value=float(low), to_value=float(high),
+                                                     step=0.0)]
+    elif isinstance(default, int) and not isinstance(default, bool) and low is not None:
+        d.integer_range = [IntegerRange(from_value=int(low), to_value=int(high), step=1)]
+    if choices:
+        d.additional_constraints = 'one of: ' + ', '.join(choices)
+    try:
+        node.declare_parameter(name, default, d)
+    except Exception as exc:
+        raise _fail_declare(node, name, exc) from None
+    value = node.get_parameter(name).value
+    if choices and value not in choices:
+        raise NodeExit(2, f'{node.get_name()}: bad parameter {name}: must be one of '
+                          f'{", ".join(choices)}, got {value!r}')
+    return value
+
+
+def make_executor(kind: str = 'events'):
+    """The executor: rclpy's EventsExecutor (2-3x cheaper per message) when available."""
+    if kind == 'events':
+        try:
+            from rclpy.experimental import EventsExecutor
+            return EventsExecutor()
+        except ImportError:                    # older rclpy
+            pass
+    return SingleThreadedExecutor()
+
+
+def _params_files(argv: list[str]) -> list[str]:
+    files = []
+    for i, arg in enumerate(argv):
+        if arg == '--params-file' and i + 1 < len(argv):
+            files.append(argv[i + 1])
+    return files
+
+
+def run_nodes(prog: str, factories: list[Callable[[], Node]], args: list[str] | None = None,
+              executor: str = 'events') -> int:
+    """The main() of every executable: init, build, spin, clean up; returns the exit code.
+
+    A missing or malformed params file, or a bad value, ends the process at start with a
+    one-line error on stderr and exit status 2. A node ends the run by setting ``done`` (and
+    optionally ``exit_code``).
+    """
+    argv = list(sys.argv if args is None else args)
+    try:
+        load_params_files(_params_files(argv))
+    except ConfigError as exc:
+        print(f'{prog}: error: {exc}', file=sys.stderr)
+        return 2
+    try:
+        rclpy.init(args=argv)
+    except Exception as exc:                  # rcl refuses the arguments
+        print(f'{prog}: error: {str(exc).splitlines()[0]}', file=sys.stderr)
+        return 2
+    nodes: list[Node] = []
+    code = 0
+    try:
+        for factory in factories:
+            nodes.append(factory())
+        ex = make_executor(executor)
+        for node in nodes:
+            ex.add_node(node)
+        while rclpy.ok() and not any(getattr(n, 'done', False) for n in nodes):
+            ex.spin_once(timeout_sec=0.1)
+        code = max([getattr(n, 'exit_code', 0) for n in nodes] or [0])
+    except NodeExit as exc:
+        print(f'{prog}: error: {exc}' if str(exc) else f'{prog}: error', file=sys.stderr)
+        code = exc.code
+    except (KeyboardInterrupt, ExternalShutdownException):
+        code = 0
+    finally:
+        for node in nodes:
+            try:
+                if hasattr(node, 'shutdown'):
+                    node.shutdown()
+                node.destroy_node()
+            except Exception:                 # already gone on Ctrl-C
+                pass
+        rclpy.try_shutdown()
+    return code

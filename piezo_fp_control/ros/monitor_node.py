@@ -1,0 +1,133 @@
+"""``run_monitor``: collects one run sample by sample and writes its figures.
+
+Subscribes to every per-sample stream of the loop, waits until the sequencer's ``phase`` says
+``done`` and every stream has reached that sample, then writes ``summary.json`` (the keys of
+``simulate``, computed by the same core code) and ``series.npz`` into ``output_dir`` and exits.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+
+from geometry_msgs.msg import PointStamped, Vector3Stamped, WrenchStamped
+import numpy as np
+from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Header
+
+from ..metrics import compute_summary, phase_series, SERIES_FIELDS
+from ..supervisor import Phase
+from .common import declare_extra, run_nodes, SAMPLE_QOS
+from .messages import stamp_ns, STATE_NAMES
+
+__all__ = ['RunMonitor', 'main']
+
+_I = {name: i for i, name in enumerate(STATE_NAMES)}
+
+
+class RunMonitor(Node):
+    """The monitor node (see the module docstring)."""
+
+    def __init__(self, **kwargs) -> None:
+        super().__init__('run_monitor', **kwargs)
+        self.out = declare_extra(self, 'output_dir', 'out/run', 'where to write the figures')
+        self.f_p2f = declare_extra(self, 'f_p2f_n', 0.015, 'P2F threshold [N]', 0.0, 17.0)
+        self.f_d = declare_extra(self, 'desired_force_n', 0.150, 'F_d [N]', 0.0, 17.0)
+        self.rate = declare_extra(self, 'control_rate_hz', 1000.0, 'control rate [Hz]', 1.0,
+                                  20000.0)
+        self.timeout_s = declare_extra(self, 'timeout_s', 600.0, 'give up after this long '
+                                       '(wall) [s]', 1.0, 1e6)
+        self.data = {k: {} for k in ('truth', 'pos', 'force', 'state', 'effort', 'volt')}
+        self.events: list[tuple[float, str]] = []
+        self.t_done = None
+        self.done = False
+        self.exit_code = 0
+        self.t0 = time.monotonic()
+        q = SAMPLE_QOS
+        self.create_subscription(JointState, 'ground_truth/joint_states', self.on_truth, q)
+        self.create_subscription(PointStamped, 'position',
+                                 lambda m: self._put('pos', m, m.point.x), q)
+        self.create_subscription(WrenchStamped, 'force',
+                                 lambda m: self._put('force', m, m.wrench.force.x), q)
+        self.create_subscription(JointState, 'controller_state',
+                                 lambda m: self._put('state', m, list(m.position)), q)
+        self.create_subscription(WrenchStamped, 'control_effort',
+                                 lambda m: self._put('effort', m, m.wrench.force.x), q)
+        self.create_subscription(Vector3Stamped, 'voltage',
+                                 lambda m: self._put('volt', m, m.vector.x), q)
+        phase_qos = QoSProfile(depth=20, durability=DurabilityPolicy.TRANSIENT_LOCAL,
+                               reliability=ReliabilityPolicy.RELIABLE)
+        self.create_subscription(Header, 'phase', self.on_phase, phase_qos)
+        self.create_timer(0.2, self.check)
+
+    def _put(self, key: str, msg, value) -> None:
+        self.data[key][stamp_ns(msg.header.stamp)] = value
+
+    def on_truth(self, msg: JointState) -> None:
+        """Ground truth: position, velocity, force, hysteresis output."""
+        self._put('truth', msg, (msg.position[0], msg.velocity[0], msg.effort[0],
+                                 msg.position[1]))
+
+    def on_phase(self, msg: Header) -> None:
+        """Phase events (stamped with the phase start)."""
+        name = msg.frame_id.upper()
+        stamp = msg.stamp.sec + msg.stamp.nanosec * 1e-9
+        if name not in Phase.__members__:
+            return
+        if not self.events or self.events[-1] != (stamp, name):
+            if name != 'IDLE':
+                self.events.append((stamp, name))
+        if name == 'DONE':
+            self.t_done = msg.stamp.sec * 1_000_000_000 + msg.stamp.nanosec
+
+    def check(self) -> None:
+        """Finish once every stream has reached the DONE sample."""
+        if time.monotonic() - self.t0 > self.timeout_s:
+            self.get_logger().error('timed out before the cycle was done')
+            self.exit_code, self.done = 1, True
+            return
+        if self.t_done is None:
+            return
+        if not all(self.t_done in d for k, d in self.data.items()):
+            return
+        self.write()
+        self.done = True
+
+    def series(self) -> dict:
+        """The run as the columns of ``simulate``'s series, up to the DONE sample."""
+        keys = sorted(k for k in self.data['state'] if k <= self.t_done)
+        rows = []
+        for k in keys:
+            x, v, f, h = self.data['truth'][k]
+            s = self.data['state'][k]
+            rows.append((k * 1e-9, 0.0, s[_I['mode']], x, v, f, self.data['pos'][k],
+                         self.data['force'][k], s[_I['x_ref']], s[_I['v_ref']], s[_I['f_ref']],
+                         s[_I['x_hat']], s[_I['v_hat']], self.data['effort'][k],
+                         self.data['volt'][k], h, s[_I['s_p']], s[_I['s_f']]))
+        table = np.array(rows, dtype=float)
+        series = {name: table[:, i].copy() for i, name in enumerate(SERIES_FIELDS)}
+        series['phase'] = phase_series(series['t_s'], self.events)
+        return series
+
+    def write(self) -> None:
+        """summary.json and series.npz."""
+        series = self.series()
+        summary = compute_summary(series, self.f_p2f, self.f_d, 1.0 / self.rate)
+        wall = time.monotonic() - self.t0
+        summary.update(sim_time_s=float(series['t_s'].size / self.rate), wall_time_s=wall,
+                       realtime_factor=float(series['t_s'].size / self.rate / wall),
+                       phase_events=[[t, n] for t, n in self.events],
+                       cycle_completed=any(n == 'RETRACT' for _, n in self.events))
+        os.makedirs(self.out, exist_ok=True)
+        np.savez(os.path.join(self.out, 'series.npz'), **series)
+        with open(os.path.join(self.out, 'summary.json'), 'w', encoding='utf-8') as handle:
+            json.dump(summary, handle, indent=2)
+        self.get_logger().info(f'wrote {self.out}/summary.json ({series["t_s"].size} samples)')
+
+
+def main(args=None) -> int:
+    """Entry point of ``run_monitor``."""
+    return run_nodes('run_monitor', [RunMonitor], args)

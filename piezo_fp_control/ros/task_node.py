@@ -1,0 +1,132 @@
+"""``cell_task``: the five-phase sequencer on DDS.
+
+Follows the controller sample by sample (``controller_state``: its mode, the switch flag and
+the measured position at each sample), steps the core :class:`CellTask`, and publishes a new
+reference *segment* on ``reference/position`` / ``reference/force`` only when a phase starts
+(latched), and the phase on ``phase`` (latched, stamped with the phase's start). A cycle starts
+``start_delay_s`` after launch (``autostart``) or on the ``~/start`` service
+(std_srvs/Trigger); ``cycles`` cycles run back to back. Before each approach the force sensor
+is tared through ``<stage>/tare_force``.
+"""
+
+from __future__ import annotations
+
+from rclpy.node import Node
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Header
+from std_srvs.srv import Trigger
+from trajectory_msgs.msg import JointTrajectory
+
+from ..supervisor import Mode, Phase
+from ..task import CellTask, TaskParams
+from .common import declare_extra, LATCHED_QOS, run_nodes, SAMPLE_QOS, SettingsBinding
+from .messages import sample_time, segment_to_msg, STATE_NAMES, to_stamp
+
+__all__ = ['CellTaskNode', 'main']
+
+_I = {name: i for i, name in enumerate(STATE_NAMES)}
+
+
+class CellTaskNode(Node):
+    """The sequencer node (see the module docstring)."""
+
+    def __init__(self, **kwargs) -> None:
+        super().__init__('cell_task', **kwargs)
+        self.settings = SettingsBinding(self, TaskParams, on_change=self._on_settings)
+        self.autostart = declare_extra(self, 'autostart', True,
+                                       'start the first cycle start_delay_s after launch')
+        self.cycles = declare_extra(self, 'cycles', 1, 'cycles to run back to back', 1,
+                                    1_000_000)
+        tare = declare_extra(self, 'tare_service', 'nanocube_sim/tare_force',
+                             'std_srvs/Trigger that zeroes the force sensor ("" to skip)')
+        self.task = CellTask(self.settings.value)
+        self.dt = 1.0 / declare_extra(self, 'control_rate_hz', 1000.0, 'control rate [Hz]', 1.0,
+                                      20000.0)
+        self.pub_pos = self.create_publisher(JointTrajectory, 'reference/position',
+                                             LATCHED_QOS)
+        self.pub_force = self.create_publisher(JointTrajectory, 'reference/force',
+                                               LATCHED_QOS)
+        self.pub_phase = self.create_publisher(Header, 'phase', LATCHED_QOS)
+        self.create_subscription(JointState, 'controller_state', self.on_state, SAMPLE_QOS)
+        self.create_service(Trigger, '~/start', self.on_start)
+        self.tare = self.create_client(Trigger, tare) if tare else None
+        self.home = None
+        self.started = 0
+        self.want_start = bool(self.autostart)
+        self.t_ready = self.settings.value.start_delay_s
+        self.mode = Mode.POSITION
+        self.t_switch = self.x_switch = None
+        self._sent = (None, None, None)
+        self.done = False
+        self._publish_phase(0.0)
+        self._publish_changes(0.0)         # the initial plan, before the loop starts
+
+    def _on_settings(self, params: TaskParams) -> None:
+        self.task.p = params                     # takes effect from the next phase on
+
+    def on_start(self, request, response):
+        """std_srvs/Trigger: start a cycle when idle or done."""
+        if self.task.phase not in (Phase.IDLE, Phase.DONE, Phase.ABORT) or self.want_start:
+            response.success, response.message = False, f'busy ({self.task.phase.name})'
+            return response
+        self.want_start = True
+        self.t_ready = -1.0
+        response.success, response.message = True, 'cycle starts at the next sample'
+        return response
+
+    def on_state(self, msg: JointState) -> None:
+        """One controller sample."""
+        values = msg.position
+        if len(values) != len(STATE_NAMES):
+            return
+        t = sample_time(msg.header.stamp, self.dt)
+        if self.home is None:
+            self.home = values[_I['x_ref']]
+        mode = Mode(int(values[_I['mode']]))
+        if values[_I['switched']]:
+            self.t_switch, self.x_switch = t, values[_I['x_meas']]
+        self.mode = mode
+        if self.want_start and t >= self.t_ready - 1e-9:
+            self.want_start = False
+            self._tare()
+            self.task.start(t, self.home)
+            self.started += 1
+        if self.task.phase is not Phase.IDLE:
+            before = self.task.phase
+            phase = self.task.step(t, mode, self.t_switch, self.x_switch)
+            if phase is Phase.DONE and before is not Phase.DONE:
+                if self.started < self.cycles:
+                    self.want_start = True
+                    self.t_ready = t + self.task.p.start_delay_s
+                else:
+                    self.get_logger().info(f'{self.started} cycle(s) done')
+        self._publish_changes(t)
+
+    def _tare(self) -> None:
+        if self.tare is None:
+            return
+        if not self.tare.service_is_ready():
+            self.get_logger().warning('tare service not available: force sensor not tared')
+            return
+        self.tare.call_async(Trigger.Request())
+
+    def _publish_changes(self, t: float) -> None:
+        task = self.task
+        stamp = to_stamp(t)
+        if task.position_segment is not self._sent[0] and task.position_segment is not None:
+            self.pub_pos.publish(segment_to_msg(task.position_segment, stamp))
+        if task.force_segment is not self._sent[1] and task.force_segment is not None:
+            self.pub_force.publish(segment_to_msg(task.force_segment, stamp))
+        if task.events and task.events[-1] is not self._sent[2]:
+            self._publish_phase(task.events[-1][0])
+        self._sent = (task.position_segment, task.force_segment,
+                      task.events[-1] if task.events else None)
+
+    def _publish_phase(self, t_start: float) -> None:
+        self.pub_phase.publish(Header(stamp=to_stamp(t_start),
+                                      frame_id=self.task.phase.name.lower()))
+
+
+def main(args=None) -> int:
+    """Entry point of ``cell_task``."""
+    return run_nodes('cell_task', [CellTaskNode], args)

@@ -1,0 +1,134 @@
+"""One schema for every parameter: description with units, allowed range, live or not.
+
+The nodes turn these entries into ROS parameter descriptors (so ``ros2 param describe`` shows
+them and rclpy refuses out-of-range values); the settings dataclasses' ``validate()`` checks
+the cross-field rules. No rclpy here.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import NamedTuple
+
+__all__ = ['ParamSpec', 'spec_for', 'UNITS']
+
+
+class ParamSpec(NamedTuple):
+    """What a node declares for one settings field."""
+
+    description: str
+    low: float | None
+    high: float | None
+    read_only: bool
+
+
+#: Unit of a parameter, from the suffix of its name.
+UNITS = [('_n_s_per_m', 'N s/m'), ('_n_per_m', 'N/m'), ('_m_per_s2', 'm/s^2'),
+         ('_m_per_s', 'm/s'), ('_m_per_v2', 'm/V^2'), ('_m_per_v', 'm/V'), ('_per_s2', '1/s^2'),
+         ('_per_s', '1/s'), ('_per_v', '1/V'), ('_v_per_s', 'V/s'), ('_kg', 'kg'), ('_hz', 'Hz'),
+         ('_m', 'm'), ('_n', 'N'), ('_v', 'V'), ('_s', 's')]
+
+BIG = 1.0e9
+
+_DOCS: dict[str, tuple[str, float | None, float | None]] = {
+    # shared
+    'control_rate_hz': ('control loop rate; the lockstep sample period is its inverse',
+                        1.0, 20000.0),
+    'v_min_v': ('lower end of the drive range', -1000.0, 1000.0),
+    'v_max_v': ('upper end of the drive range', -1000.0, 1000.0),
+    'v_home_v': ('voltage after the power-up homing ramp v_min -> v_max -> v_home',
+                 -1000.0, 1000.0),
+    'nominal_stiffness_n_per_m': ('stiffness K the controller and compensator assume',
+                                  0.0, BIG),
+    'f_p2f_n': ('position -> force switching threshold (measured force above it)', 0.0, 17.0),
+    # stage
+    'mass_kg': ('true moving mass of the axis', 0.0, 100.0),
+    'stiffness_n_per_m': ('true stiffness of the axis', 0.0, BIG),
+    'damping_n_s_per_m': ('true damping of the axis', 0.0, BIG),
+    'bw_d1_m_per_v': ('Bouc-Wen linear gain of the true hysteresis', 0.0, 1.0),
+    'bw_d2_m_per_v2': ('Bouc-Wen quadratic gain (asymmetry) of the true hysteresis', 0.0, 1.0),
+    'bw_alpha': ('Bouc-Wen alpha (loop size)', 0.0, 1.0),
+    'bw_beta_per_v': ('Bouc-Wen beta (loop shape)', 0.0, 10.0),
+    'bw_gamma_per_v': ('Bouc-Wen gamma (loop shape, <= beta)', 0.0, 10.0),
+    'object_enabled': ('whether an object is in front of the tip', None, None),
+    'object_position_m': ('position at which the tip meets the object', -1.0, 1.0),
+    'object_stiffness_n_per_m': ('Kelvin-Voigt stiffness of the object', 0.0, BIG),
+    'object_damping_n_s_per_m': ('Kelvin-Voigt damping of the object', 0.0, BIG),
+    'position_noise_m': ('capacitive sensor white noise, RMS', 0.0, 1e-3),
+    'position_resolution_m': ('capacitive sensor resolution (0: none)', 0.0, 1e-3),
+    'force_noise_n': ('force sensor white noise, RMS', 0.0, 17.0),
+    'force_resolution_n': ('force sensor resolution (0: none)', 0.0, 17.0),
+    'force_bias_n': ('force sensor bias before taring', -17.0, 17.0),
+    'force_range_n': ('force sensor range (+/-)', 0.0, 1000.0),
+    'physics_rate_hz': ('physics rate locating contact events (integer multiple of the '
+                        'control rate)', 1.0, 1e7),
+    'seed': ('seed of the sensor noise (same seed, same run)', 0, 2 ** 31 - 1),
+    # controller
+    'nominal_mass_kg': ('mass M the controller assumes', 0.0, 100.0),
+    'nominal_damping_n_s_per_m': ('damping C the controller assumes', 0.0, BIG),
+    'lambda_1_per_s': ('position sliding surface: gain on the error', 0.0, BIG),
+    'lambda_2_per_s2': ('position sliding surface: gain on the error integral', 0.0, BIG),
+    'eta_1_n_s_per_m': ('position law: linear gain on S_p', 0.0, BIG),
+    'eta_2_n': ('position law: robust (switching) gain, >= the perturbation bound', 0.0, BIG),
+    'boundary_layer_1_m_per_s': ('position law: boundary layer of sat(S_p/eps_1)', 0.0, BIG),
+    'impedance_mass_kg': ('target impedance mass M_c', 0.0, 100.0),
+    'impedance_damping_n_s_per_m': ('target impedance damping C_c', 0.0, BIG),
+    'eta_3_n': ('force law: robust (switching) gain', 0.0, BIG),
+    'eta_4_n_s_per_m': ("force law: linear gain on S_f (0: the paper's form)", 0.0, BIG),
+    'boundary_layer_2_m_per_s': ('force law: boundary layer of sat(S_f/eps_2)', 0.0, BIG),
+    'observer_epsilon_s': ('high-gain observer epsilon (time scale)', 0.0, 10.0),
+    'observer_alpha_1': ('high-gain observer alpha_1', 0.0, 100.0),
+    'observer_alpha_2': ('high-gain observer alpha_2', 0.0, 100.0),
+    'f_f2p_n': ('force -> position threshold while unloading (force below it)', 0.0, 17.0),
+    'debounce_samples': ('consecutive samples beyond a threshold before a switch', 1, 1000),
+    'spline_duration_s': ('duration of the switch-back cubic spline', 0.0, 10.0),
+    'track_time_constant_s': ('time constant of the reference tracking the position in '
+                              'force mode', 0.0, 10.0),
+    'force_limit_n': ('measured force above this: leave force mode and retract', 0.0, 17.0),
+    'safety_retract_m': ('distance of the safety retraction', 0.0, 1e-3),
+    'safety_retract_speed_m_per_s': ('speed of the safety retraction', 0.0, 1e-2),
+    # compensator
+    'slew_rate_v_per_s': ('voltage slew-rate limit (0: none)', 0.0, BIG),
+    # task
+    'start_delay_s': ('hold still this long before a cycle', 0.0, 3600.0),
+    'settle_s': ('rest at the start before the approach move', 0.0, 60.0),
+    'approach_speed_m_per_s': ('approach speed (constant)', 0.0, 1e-3),
+    'approach_accel_m_per_s2': ('approach acceleration to and from speed', 0.0, 10.0),
+    'approach_max_distance_m': ('no contact within this distance: abort and retract',
+                                0.0, 1e-3),
+    'contact_dwell_s': ('hold F_P2F after contact before loading', 0.0, 60.0),
+    'loading_s': ('duration of the smooth ramp from F_P2F to F_d', 0.0, 600.0),
+    'desired_force_n': ('force to hold, F_d', 0.0, 17.0),
+    'hold_s': ('duration of the hold at F_d', 0.0, 3600.0),
+    'unloading_s': ('duration of the smooth ramp down', 0.0, 600.0),
+    'unload_target_n': ('force at the end of the unloading ramp (below F_F2P)', 0.0, 17.0),
+    'unload_timeout_s': ('abort if still in force mode this long after the ramp', 0.0, 600.0),
+    'retract_speed_m_per_s': ('retraction speed (constant)', 0.0, 1e-2),
+    'retract_accel_m_per_s2': ('retraction deceleration at the end', 0.0, 100.0),
+    'final_settle_s': ('rest after the retraction before the cycle ends', 0.0, 60.0),
+    # identification
+    'frequency_hz': ('frequency of the decaying identification sinusoid', 0.0, 20.0),
+    'cycles': ('number of sinusoid cycles', 2, 10000),
+    'final_amplitude_ratio': ('amplitude at the end over amplitude at the start', 0.0, 1.0),
+    'n_play': ('number of play operators (thresholds j (v_max - v_min) / (2 n))', 2, 100),
+    'n_deadzone': ('number of dead-zone operators of the asymmetric part', 0, 50),
+    'descent_s': ('ramp from the home voltage to v_min before the excitation', 0.0, 600.0),
+}
+
+
+def _unit(name: str) -> str:
+    for suffix, unit in UNITS:
+        if name.endswith(suffix):
+            return unit
+    return ''
+
+
+def spec_for(cls: type, name: str, live: bool = True) -> ParamSpec:
+    """The spec of field ``name`` of settings class ``cls``."""
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    if name not in fields:
+        raise KeyError(name)
+    desc, low, high = _DOCS.get(name, (name.replace('_', ' '), None, None))
+    unit = _unit(name)
+    text = f'{desc} [{unit}]' if unit else desc
+    return ParamSpec(text, low, high, not live)
