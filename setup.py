@@ -32,6 +32,8 @@ setup(
             'cell_task = piezo_fp_control.ros.task_node:main',
             'pi_identify = piezo_fp_control.ros.identify_node:main',
             'run_monitor = piezo_fp_control.ros.monitor_node:main',
+            'fp_stack = piezo_fp_control.ros.stack:main',
+            'param_tool = piezo_fp_control.ros.param_tool:main',
         ],
     },
 )

@@ -314,12 +314,14 @@ class FPController:
         return ControlOutput(u, mode, switched, self.x_ref, self.v_ref, fd, s_p, s_f)
 
     def _trip(self, t: float, x_hat: float, force_n: float) -> None:
-        """Force above ``force_limit_n``: retract by ``safety_retract_m`` in position mode."""
+        """Force above ``force_limit_n``: retract by ``safety_retract_m`` in position mode
+        (from the lower of the reference and the estimate: always away from the object).
+        """
         p = self.p
         self.tripped = True
         self.trips += 1
         self._trip_source = self._segment_seen
-        self._safety_move = RetractPlan(x_hat - p.safety_retract_m,
+        self._safety_move = RetractPlan(min(self.x_ref, x_hat) - p.safety_retract_m,
                                         p.safety_retract_speed_m_per_s,
                                         10 * p.safety_retract_speed_m_per_s)
         self.last_trip = (t, force_n)

@@ -33,7 +33,7 @@ if command -v ros2 >/dev/null 2>&1 && ros2 pkg prefix piezo_fp_control >/dev/nul
   PY=python3
   CONFIG="$(ros2 pkg prefix piezo_fp_control)/share/piezo_fp_control/config"
 else
-  bash "$ROOT/scripts/setup_venv.sh"
+  [ -n "${PIEZO_SKIP_SETUP:-}" ] || bash "$ROOT/scripts/setup_venv.sh"
   LAUNCHER=()
   PY="$ROOT/.venv/bin/python"
   CONFIG="$ROOT/config"
@@ -107,9 +107,11 @@ nanocube_sim:
 pi_compensator:
   ros__parameters:
     use_sim_time: $SIM_TIME
+    clock_mode: $MODE
 fp_controller:
   ros__parameters:
     use_sim_time: $SIM_TIME
+    clock_mode: $MODE
 cell_task:
   ros__parameters:
     use_sim_time: $SIM_TIME

@@ -22,12 +22,16 @@ from ..config import load_params_files
 from ..errors import ConfigError
 from ..schema import spec_for
 
-__all__ = ['SAMPLE_QOS', 'LATCHED_QOS', 'SettingsBinding', 'run_nodes', 'make_executor',
-           'declare_extra', 'NodeExit']
+__all__ = ['SAMPLE_QOS', 'REALTIME_QOS', 'input_qos', 'LATCHED_QOS', 'SettingsBinding',
+           'run_nodes', 'make_executor', 'declare_extra', 'NodeExit']
 
 #: Per-sample streams of the loop: reliable, deep enough that nothing is lost in lockstep.
 SAMPLE_QOS = QoSProfile(reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST,
                         depth=1000, durability=DurabilityPolicy.VOLATILE)
+#: Per-sample inputs of a real-time loop: only the newest sample matters (no backlog).
+REALTIME_QOS = QoSProfile(reliability=ReliabilityPolicy.RELIABLE,
+                          history=HistoryPolicy.KEEP_LAST, depth=1,
+                          durability=DurabilityPolicy.VOLATILE)
 #: Status and plans: the last value is kept for late joiners (``mode``, ``phase``, segments).
 LATCHED_QOS = QoSProfile(reliability=ReliabilityPolicy.RELIABLE,
                          history=HistoryPolicy.KEEP_LAST, depth=1,
@@ -158,6 +162,15 @@ def declare_extra(node: Node, name: str, default: Any, description: str,
         raise NodeExit(2, f'{node.get_name()}: bad parameter {name}: must be one of '
                           f'{", ".join(choices)}, got {value!r}')
     return value
+
+
+def input_qos(node: Node) -> QoSProfile:
+    """QoS of a loop node's per-sample inputs, from the shared ``clock_mode`` parameter:
+    lockstep keeps every sample (deterministic, nothing lost), realtime only the newest.
+    """
+    mode = declare_extra(node, 'clock_mode', 'lockstep', 'lockstep or realtime (as the stage)',
+                         choices=('lockstep', 'realtime'))
+    return SAMPLE_QOS if mode == 'lockstep' else REALTIME_QOS
 
 
 def make_executor(kind: str = 'events'):

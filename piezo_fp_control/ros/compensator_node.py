@@ -18,7 +18,14 @@ from rclpy.node import Node
 from ..compensator import Compensator, CompensatorParams
 from ..errors import ConfigError
 from ..hysteresis import model_from_params
-from .common import DIAG_QOS, NodeExit, run_nodes, SAMPLE_QOS, SettingsBinding
+from .common import (
+    DIAG_QOS,
+    input_qos,
+    NodeExit,
+    run_nodes,
+    SAMPLE_QOS,
+    SettingsBinding,
+)
 from .messages import stamp_ns
 
 __all__ = ['PiCompensator', 'main']
@@ -56,7 +63,8 @@ class PiCompensator(Node):
         self.comp = Compensator(model, self.settings.value)
         self.pub = self.create_publisher(Vector3Stamped, 'voltage', SAMPLE_QOS)
         self.pub_diag = self.create_publisher(DiagnosticArray, '/diagnostics', DIAG_QOS)
-        self.create_subscription(WrenchStamped, 'control_effort', self.on_effort, SAMPLE_QOS)
+        qin = input_qos(self)
+        self.create_subscription(WrenchStamped, 'control_effort', self.on_effort, qin)
         self.create_timer(1.0, self.publish_diagnostics)
         self._msg = Vector3Stamped()
         self._last_ns = None

@@ -28,7 +28,15 @@ from trajectory_msgs.msg import JointTrajectory
 
 from ..control import ControllerParams, FPController
 from ..supervisor import Phase
-from .common import declare_extra, DIAG_QOS, LATCHED_QOS, run_nodes, SAMPLE_QOS, SettingsBinding
+from .common import (
+    declare_extra,
+    DIAG_QOS,
+    input_qos,
+    LATCHED_QOS,
+    run_nodes,
+    SAMPLE_QOS,
+    SettingsBinding,
+)
 from .messages import msg_to_segment, sample_time, stamp_ns, STATE_NAMES
 
 __all__ = ['FpController', 'main']
@@ -52,8 +60,9 @@ class FpController(Node):
         self.pub_state = self.create_publisher(JointState, 'controller_state', SAMPLE_QOS)
         self.pub_mode = self.create_publisher(Header, 'mode', LATCHED_QOS)
         self.pub_diag = self.create_publisher(DiagnosticArray, '/diagnostics', DIAG_QOS)
-        self.create_subscription(PointStamped, 'position', self.on_position, SAMPLE_QOS)
-        self.create_subscription(WrenchStamped, 'force', self.on_force, SAMPLE_QOS)
+        qin = input_qos(self)
+        self.create_subscription(PointStamped, 'position', self.on_position, qin)
+        self.create_subscription(WrenchStamped, 'force', self.on_force, qin)
         self.create_subscription(JointTrajectory, 'reference/position', self.on_pos_ref,
                                  LATCHED_QOS)
         self.create_subscription(JointTrajectory, 'reference/force', self.on_force_ref,

@@ -80,8 +80,9 @@ class RunMonitor(Node):
         if not self.events or self.events[-1] != (stamp, name):
             if name != 'IDLE':
                 self.events.append((stamp, name))
-        if name == 'DONE':
+        if name == 'DONE' and self.t_done is None:
             self.t_done = msg.stamp.sec * 1_000_000_000 + msg.stamp.nanosec
+            self._t_done_seen = time.monotonic()
 
     def check(self) -> None:
         """Finish once every stream has reached the DONE sample."""
@@ -91,14 +92,18 @@ class RunMonitor(Node):
             return
         if self.t_done is None:
             return
-        if not all(self.t_done in d for k, d in self.data.items()):
-            return
+        if not all(self.t_done in d for d in self.data.values()):
+            if time.monotonic() - self._t_done_seen < 5.0:
+                return
+            self.get_logger().warning('some streams never reached the done sample')
         self.write()
         self.done = True
 
     def series(self) -> dict:
         """The run as the columns of ``simulate``'s series, up to the DONE sample."""
-        keys = sorted(k for k in self.data['state'] if k <= self.t_done)
+        keys = sorted(k for k in self.data['state'] if k <= self.t_done
+                      and all(k in d for d in self.data.values()))
+        self.incomplete = sum(1 for k in self.data['state'] if k <= self.t_done) - len(keys)
         rows = []
         for k in keys:
             x, v, f, h = self.data['truth'][k]
@@ -120,7 +125,8 @@ class RunMonitor(Node):
         summary.update(sim_time_s=float(series['t_s'].size / self.rate), wall_time_s=wall,
                        realtime_factor=float(series['t_s'].size / self.rate / wall),
                        phase_events=[[t, n] for t, n in self.events],
-                       cycle_completed=any(n == 'RETRACT' for _, n in self.events))
+                       cycle_completed=any(n == 'RETRACT' for _, n in self.events),
+                       samples_incomplete=self.incomplete)
         os.makedirs(self.out, exist_ok=True)
         np.savez(os.path.join(self.out, 'series.npz'), **series)
         with open(os.path.join(self.out, 'summary.json'), 'w', encoding='utf-8') as handle:

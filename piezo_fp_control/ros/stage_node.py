@@ -32,7 +32,14 @@ from sensor_msgs.msg import JointState
 from std_srvs.srv import Trigger
 
 from ..plant import Stage, StageParams
-from .common import declare_extra, DIAG_QOS, run_nodes, SAMPLE_QOS, SettingsBinding
+from .common import (
+    declare_extra,
+    DIAG_QOS,
+    REALTIME_QOS,
+    run_nodes,
+    SAMPLE_QOS,
+    SettingsBinding,
+)
 from .messages import stamp_ns, to_stamp
 
 __all__ = ['NanocubeSim', 'main']
@@ -78,7 +85,8 @@ class NanocubeSim(Node):
         self.lockstep = self.clock_mode == 'lockstep'
         self.pub_clock = (self.create_publisher(ClockMsg, '/clock', SAMPLE_QOS)
                           if self.lockstep else None)
-        self.create_subscription(Vector3Stamped, 'voltage', self.on_voltage, SAMPLE_QOS)
+        self.create_subscription(Vector3Stamped, 'voltage', self.on_voltage,
+                                 SAMPLE_QOS if self.lockstep else REALTIME_QOS)
         self.create_service(Trigger, '~/tare_force', self.on_tare)
 
         self._msg_pos = PointStamped()
