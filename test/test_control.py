@@ -159,3 +159,17 @@ def test_compensator_slew_limit():
     comp = Compensator(model, dataclasses.replace(comp_p, slew_rate_v_per_s=1000.0))
     v0 = comp.voltage
     assert comp.step(1e6) == pytest.approx(v0 + 1.0)
+
+
+def test_force_above_the_limit_retracts_in_position_mode():
+    sp, cp, model, comp_p = nominal_setup()
+    ctrl = FPController(cp)
+    ctrl.reset(150e-6)
+    ctrl.supervisor.mode = Mode.FORCE
+    profile = ForceProfile(0.0, 0.15, 0.15)
+    out = ctrl.step(0.0, 150e-6, cp.force_limit_n + 0.1, Phase.HOLD, None, profile)
+    assert out.mode is Mode.POSITION and ctrl.tripped
+    refs = [ctrl.step(k * 1e-3, 150e-6, 0.0, Phase.HOLD, None, profile).x_ref_m
+            for k in range(1, 800)]
+    assert np.all(np.diff(refs) <= 1e-15)              # always away from the object
+    assert refs[-1] == pytest.approx(150e-6 - cp.safety_retract_m, abs=1e-9)

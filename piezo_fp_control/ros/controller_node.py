@@ -54,6 +54,9 @@ class FpController(Node):
         self.input_timeout_s = declare_extra(
             self, 'input_timeout_s', 0.05, 'realtime: position/force older than this (wall) '
             'make the controller hold its last command [s]', 0.001, 60.0, read_only=False)
+        self.publish_state = declare_extra(self, 'publish_state', True,
+                                           'publish controller_state each sample (cell_task '
+                                           'and the record need it)')
         self.ctrl = FPController(self.settings.value)
         self._pending_ns = None
         self.pub_effort = self.create_publisher(WrenchStamped, 'control_effort', SAMPLE_QOS)
@@ -167,6 +170,8 @@ class FpController(Node):
         self._last_wall = time.monotonic()
         self._stale = False
         self.counts['samples'] += 1
+        if not self.publish_state and not out.switched:
+            return
         st = self._state
         st.header.stamp = stamp
         st.position = [out.x_ref_m, out.v_ref_m_per_s, out.f_ref_n, out.s_p, out.s_f,

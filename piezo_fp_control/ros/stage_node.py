@@ -71,6 +71,8 @@ class NanocubeSim(Node):
         self.max_samples = declare_extra(self, 'max_samples', 0,
                                          'stop publishing after this many samples (0: never)',
                                          0, 2 ** 31 - 1)
+        self.publish_truth = declare_extra(self, 'publish_ground_truth', True,
+                                           'publish ground_truth/joint_states each sample')
         self.settings = SettingsBinding(self, StageParams, live=LIVE,
                                         on_change=self._on_settings)
         self.stage = Stage(self.settings.value)
@@ -128,12 +130,13 @@ class NanocubeSim(Node):
         self._msg_force.header.stamp = stamp
         self._msg_force.wrench.force.x = m.force_n
         self.pub_force.publish(self._msg_force)
-        tr = self._msg_truth
-        tr.header.stamp = stamp
-        tr.position = [m.true_position_m, m.hysteresis_m]
-        tr.velocity = [m.true_velocity_m_per_s, 0.0]
-        tr.effort = [m.true_force_n, 0.0]
-        self.pub_truth.publish(tr)
+        if self.publish_truth:
+            tr = self._msg_truth
+            tr.header.stamp = stamp
+            tr.position = [m.true_position_m, m.hysteresis_m]
+            tr.velocity = [m.true_velocity_m_per_s, 0.0]
+            tr.effort = [m.true_force_n, 0.0]
+            self.pub_truth.publish(tr)
         self._sent_wall = time.monotonic()
         self._current_ns = stamp_ns(stamp)
         self._answered = False

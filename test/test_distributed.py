@@ -1,0 +1,79 @@
+"""The experiment distributed over DDS (scripts/run_experiment.sh, every node its own process)
+against the in-process ``simulate``: same seed, same run, sample for sample."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+
+import numpy as np
+import pytest
+from rosutil import ROOT, ros_env
+
+from piezo_fp_control.hysteresis import load_weights
+from piezo_fp_control.simulation import run_experiment
+
+PAPER_POSITION_M, PAPER_FORCE_N, PAPER_OVERSHOOT_PCT = 0.59e-6, 4.48e-3, 7.9
+
+
+def run_script(out, *extra, timeout=600):
+    env = ros_env()
+    env['PIEZO_SKIP_SETUP'] = '1'                 # run_tests.sh installed the package
+    proc = subprocess.run(['bash', os.path.join(ROOT, 'scripts', 'run_experiment.sh'),
+                           '--out', str(out), *extra], env=env, capture_output=True,
+                          text=True, timeout=timeout)
+    return proc
+
+
+@pytest.fixture(scope='module')
+def lockstep_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp('lockstep')
+    proc = run_script(out)
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    return out, proc
+
+
+def test_distributed_run_equals_simulate(lockstep_run, default_config):
+    out, _ = lockstep_run
+    model = load_weights(str(out / 'pi_weights.yaml'), v0=default_config.stage.v_min_v)
+    ref, _ = run_experiment(default_config, model)
+    got = np.load(out / 'series.npz')
+    assert got['t_s'].size == ref['t_s'].size
+    for name in ('x_true_m', 'x_meas_m', 'x_ref_m', 'x_hat_m'):
+        assert np.max(np.abs(got[name] - ref[name])) <= 1e-9, name
+    for name in ('f_true_n', 'f_meas_n', 'f_ref_n', 'effort_n'):
+        assert np.max(np.abs(got[name] - ref[name])) <= 1e-9, name
+    np.testing.assert_array_equal(got['mode'], ref['mode'])
+    np.testing.assert_array_equal(got['phase'], ref['phase'])
+    assert np.max(np.abs(got['voltage_v'] - ref['voltage_v'])) <= 1e-9
+
+
+def test_distributed_run_meets_the_paper_figures(lockstep_run):
+    out, proc = lockstep_run
+    s = json.loads((out / 'summary.json').read_text())
+    assert s['position_error_max_m'] <= 0.75 * PAPER_POSITION_M
+    assert s['force_error_max_n'] <= 0.75 * PAPER_FORCE_N
+    assert s['contact_overshoot_pct'] <= 0.75 * PAPER_OVERSHOOT_PCT
+    assert s['mode_switches'] == 2
+    assert s['reference_jump_max_m'] < 1e-9
+    assert 'ROS_DOMAIN_ID=' in proc.stdout
+    logs = sorted(os.listdir(out / 'logs'))
+    for node in ('nanocube_sim', 'pi_compensator', 'fp_controller', 'cell_task', 'pi_identify'):
+        assert f'{node}.log' in logs
+
+
+def test_identification_over_dds_matches_in_process(lockstep_run, identified):
+    out, _ = lockstep_run
+    fit = json.loads((out / 'pi_weights_fit.json').read_text())
+    assert fit['pi_fit_rms_pct'] == pytest.approx(identified[0].rms_pct, rel=1e-9)
+
+
+def test_realtime_run_completes_and_counts(tmp_path):
+    proc = run_script(tmp_path, '--realtime')
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    s = json.loads((tmp_path / 'summary.json').read_text())
+    assert s['mode_switches'] == 2
+    assert s['cycle_completed']
+    # real time on a loaded 2-core machine: figures are looser than lockstep's
+    assert s['force_error_max_n'] <= PAPER_FORCE_N
