@@ -3,11 +3,13 @@
 # identification (nanocube_sim without the object + pi_identify), then one five-phase cycle
 # (nanocube_sim, pi_compensator, fp_controller, cell_task, run_monitor).
 #
-# Usage: scripts/run_experiment.sh [--out DIR] [--realtime] [--timeout S]
+# Usage: scripts/run_experiment.sh [--out DIR] [--realtime] [--timeout S] [--storage mcap|sqlite3]
 #   --out DIR     where summary.json, series.npz, pi_weights.yaml and logs/ go
 #                 (default: out/experiment)
 #   --realtime    stage on a wall-clock timer (zero-order hold) instead of lockstep
 #   --timeout S   give up after S seconds of wall time (default 600)
+#   --storage X   bag storage of the recording in DIR/bag (default mcap); DIR/report/ gets
+#                 the figures and the summary computed from the bag
 # Uses `ros2 run piezo_fp_control <exe>` when a ROS 2 install with this package is sourced,
 # the console scripts in .venv otherwise. ROS_DOMAIN_ID is random unless set; it is printed,
 # so that `ros2 param` from another terminal can join. Ctrl-C stops every node.
@@ -16,11 +18,13 @@ ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 OUT="$ROOT/out/experiment"
 MODE=lockstep
 TIMEOUT=600
+STORAGE=mcap
 while [ $# -gt 0 ]; do
   case "$1" in
     --out) OUT="$2"; shift 2 ;;
     --realtime) MODE=realtime; shift ;;
     --timeout) TIMEOUT="$2"; shift 2 ;;
+    --storage) STORAGE="$2"; shift 2 ;;
     -h|--help) sed -n '2,15p' "$0"; exit 0 ;;
     *) echo "run_experiment.sh: unknown option $1" >&2; exit 2 ;;
   esac
@@ -123,6 +127,11 @@ run_monitor:
 pi_identify:
   ros__parameters:
     output_file: $OUT/pi_weights.yaml
+stage_recorder:
+  ros__parameters:
+    use_sim_time: $SIM_TIME
+    bag_path: $OUT/bag
+    storage: $STORAGE
 EOF
 cat >"$PARAMS/identify_stage.yaml" <<EOF
 nanocube_sim:
@@ -141,9 +150,11 @@ wait_for "${PIDS[1]}" "$TIMEOUT" || { echo "[run] identification failed" >&2; ex
 grep 'PI identification' "$LOGS/pi_identify.log" || true
 stop_all
 
-echo "[run] 2/2 experiment ($MODE)"
+echo "[run] 2/2 experiment ($MODE), recording into $OUT/bag ($STORAGE)"
+rm -rf "$OUT/bag" "$OUT/report"
+start stage_recorder stage_recorder --ros-args "${P[@]}" --params-file "$PARAMS/run.yaml"
 start run_monitor run_monitor --ros-args "${P[@]}" --params-file "$PARAMS/run.yaml"
-MONITOR="${PIDS[0]}"
+MONITOR="${PIDS[1]}"
 start pi_compensator pi_compensator --ros-args "${P[@]}" --params-file "$CONFIG/pi_compensator.yaml" \
   --params-file "$OUT/pi_weights.yaml" --params-file "$PARAMS/run.yaml"
 start fp_controller fp_controller --ros-args "${P[@]}" --params-file "$CONFIG/fp_controller.yaml" \
@@ -161,9 +172,13 @@ for i in "${!PIDS[@]}"; do
     status=1
   fi
 done
-stop_all
+stop_all                     # SIGINT: the recorder closes the bag complete
 if [ -f "$OUT/summary.json" ] && [ "$status" = 0 ]; then
   "$PY" -c 'import json,sys; from piezo_fp_control.simulate_main import _table; print(_table(json.load(open(sys.argv[1]))))' "$OUT/summary.json"
-  echo "[run] wrote $OUT/summary.json, series.npz, pi_weights.yaml, logs/"
+  if [ ${#LAUNCHER[@]} -gt 0 ]; then REPORT=(ros2 run piezo_fp_control stage_report); else REPORT=("$ROOT/.venv/bin/stage_report"); fi
+  "${REPORT[@]}" --bag "$OUT/bag" --identification "$OUT/pi_weights_data.npz" \
+    --out "$OUT/report" --f-d "$F_D" > "$LOGS/stage_report.log" 2>&1 || {
+      echo "[run] stage_report failed; see $LOGS/stage_report.log" >&2; status=1; }
+  echo "[run] wrote $OUT/summary.json, series.npz, pi_weights.yaml, bag/, report/, logs/"
 fi
 exit "$status"

@@ -1,0 +1,200 @@
+"""Bags of a run: restoring one cut short by SIGKILL, reading one back into a time series.
+
+No rclpy here: ``rosbags`` (and ``mcap``) only, so a bag can be looked at on any machine.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+from pathlib import Path
+import shutil
+import sqlite3
+import sys
+
+import numpy as np
+
+from .metrics import compute_summary, phase_series, SERIES_FIELDS
+
+__all__ = ['restore_bag', 'read_series', 'bag_counts', 'restore_main', 'STATE_NAMES']
+
+STATE_NAMES = ['x_ref', 'v_ref', 'f_ref', 's_p', 's_f', 'x_hat', 'v_hat', 'x_meas', 'mode',
+               'switched']
+
+
+def _typestore():
+    from rosbags.typesys import get_typestore, Stores
+    return get_typestore(Stores.ROS2_JAZZY)
+
+
+def _raw_from_mcap(path: Path):
+    """(topic, type, msgdef, [(log_time, data)...]) from an MCAP file, as far as it is whole."""
+    from mcap.exceptions import McapError
+    from mcap.records import Channel, Message, Schema
+    from mcap.stream_reader import StreamReader
+    schemas, channels, msgs = {}, {}, {}
+    with open(path, 'rb') as handle:
+        try:
+            for rec in StreamReader(handle, skip_magic=False).records:
+                if isinstance(rec, Schema):
+                    schemas[rec.id] = rec
+                elif isinstance(rec, Channel):
+                    channels[rec.id] = rec
+                    msgs.setdefault(rec.id, [])
+                elif isinstance(rec, Message):
+                    msgs.setdefault(rec.channel_id, []).append((rec.log_time, rec.data))
+        except (McapError, EOFError, ValueError, OSError, Exception):   # truncated tail
+            pass
+    out = []
+    for cid, ch in channels.items():
+        schema = schemas.get(ch.schema_id)
+        if schema is None:
+            continue
+        out.append((ch.topic, schema.name, schema.data.decode(), msgs.get(cid, [])))
+    return out
+
+
+def _raw_from_sqlite(path: Path):
+    con = sqlite3.connect(f'file:{path}?mode=ro', uri=True)
+    try:
+        topics = con.execute('SELECT id, name, type FROM topics').fetchall()
+        defs = {}
+        try:
+            for name, enc in con.execute('SELECT topic_type, encoded_message_definition '
+                                         'FROM message_definitions'):
+                defs[name] = enc
+        except sqlite3.Error:
+            pass
+        out = []
+        for tid, name, type_name in topics:
+            rows = con.execute('SELECT timestamp, data FROM messages WHERE topic_id = ? '
+                               'ORDER BY id', (tid,)).fetchall()
+            out.append((name, type_name, defs.get(type_name), [(t, bytes(d)) for t, d in rows]))
+        return out
+    finally:
+        con.close()
+
+
+def restore_bag(bag: str | os.PathLike) -> dict[str, int]:
+    """Rebuild a complete bag from what a killed recorder left on disk, in place.
+
+    The damaged directory is kept beside it as ``<bag>.damaged``. Returns the messages per
+    topic that were saved.
+    """
+    from rosbags.rosbag2 import StoragePlugin, Writer
+    bag = Path(bag)
+    files = list(bag.glob('*.mcap')) or list(bag.glob('*.db3'))
+    if not files:
+        raise FileNotFoundError(f'{bag}: no .mcap or .db3 file')
+    src = files[0]
+    raw = _raw_from_mcap(src) if src.suffix == '.mcap' else _raw_from_sqlite(src)
+    store = _typestore()
+    damaged = bag.with_name(bag.name + '.damaged')
+    if damaged.exists():
+        shutil.rmtree(damaged)
+    bag.rename(damaged)
+    plugin = StoragePlugin.MCAP if src.suffix == '.mcap' else StoragePlugin.SQLITE3
+    writer = Writer(bag, version=9, storage_plugin=plugin)
+    writer.open()
+    counts = {}
+    entries = []
+    for topic, type_name, msgdef, msgs in raw:
+        if not msgdef:
+            msgdef, _ = store.generate_msgdef(type_name, ros_version=2)
+        conn = writer.add_connection(topic, type_name, msgdef=msgdef,
+                                     rihs01=store.hash_rihs01(type_name))
+        counts[topic] = len(msgs)
+        entries.extend((t, i, conn, d) for i, (t, d) in enumerate(msgs))
+    for t, _, conn, data in sorted(entries, key=lambda e: (e[0], e[1])):
+        writer.write(conn, t, data)
+    writer.close()
+    for extra in ('params.yaml', 'recording.json'):
+        if (damaged / extra).exists():
+            shutil.copy(damaged / extra, bag / extra)
+    return counts
+
+
+def bag_counts(bag: str | os.PathLike) -> dict[str, int]:
+    """Messages per topic, read with ``rosbags``."""
+    from rosbags.rosbag2 import Reader
+    with Reader(bag) as reader:
+        return {c.topic: c.msgcount for c in reader.connections}
+
+
+def read_series(bag: str | os.PathLike) -> tuple[dict[str, np.ndarray], list]:
+    """The run's series (the columns of ``simulate``) and phase events from a bag."""
+    from rosbags.rosbag2 import Reader
+    store = _typestore()
+    data: dict[str, dict[int, object]] = {k: {} for k in
+                                         ('truth', 'pos', 'force', 'state', 'effort', 'volt')}
+    events = []
+    names = {'ground_truth/joint_states': 'truth', 'position': 'pos', 'force': 'force',
+             'controller_state': 'state', 'control_effort': 'effort', 'voltage': 'volt'}
+    with Reader(bag) as reader:
+        ns = '/'
+        for conn in reader.connections:
+            if conn.topic.endswith('/position') and not conn.topic.endswith('reference/position'):
+                ns = conn.topic[:-len('position')]
+        for conn, stamp, raw in reader.messages():
+            rel = conn.topic[len(ns):] if conn.topic.startswith(ns) else conn.topic
+            key = names.get(rel)
+            if rel == 'phase':
+                msg = store.deserialize_cdr(raw, conn.msgtype)
+                t = msg.stamp.sec + msg.stamp.nanosec * 1e-9
+                name = msg.frame_id.upper()
+                if name != 'IDLE' and (not events or events[-1] != (t, name)):
+                    events.append((t, name))
+                continue
+            if key is None:
+                continue
+            msg = store.deserialize_cdr(raw, conn.msgtype)
+            if key == 'truth':
+                value = (msg.position[0], msg.velocity[0], msg.effort[0], msg.position[1])
+            elif key == 'pos':
+                value = msg.point.x
+            elif key in ('force', 'effort'):
+                value = msg.wrench.force.x
+            elif key == 'volt':
+                value = msg.vector.x
+            else:
+                value = list(msg.position)
+            data[key][stamp] = value
+    done = [t for t, n in events if n == 'DONE']
+    t_done = int(round(done[0] * 1e9)) if done else max(data['state'] or [0])
+    idx = {n: i for i, n in enumerate(STATE_NAMES)}
+    keys = sorted(k for k in data['state'] if k <= t_done and all(k in d for d in data.values()))
+    rows = []
+    for k in keys:
+        x, v, f, h = data['truth'][k]
+        s = data['state'][k]
+        rows.append((k * 1e-9, 0.0, s[idx['mode']], x, v, f, data['pos'][k], data['force'][k],
+                     s[idx['x_ref']], s[idx['v_ref']], s[idx['f_ref']], s[idx['x_hat']],
+                     s[idx['v_hat']], data['effort'][k], data['volt'][k], h, s[idx['s_p']],
+                     s[idx['s_f']]))
+    table = np.array(rows, dtype=float).reshape(-1, len(SERIES_FIELDS))
+    series = {name: table[:, i].copy() for i, name in enumerate(SERIES_FIELDS)}
+    series['phase'] = phase_series(series['t_s'], events)
+    return series, events
+
+
+def summary_from_series(series, events, f_p2f_n: float, f_d_n: float, rate_hz: float) -> dict:
+    """The summary of a recorded run (the keys of ``simulate``)."""
+    s = compute_summary(series, f_p2f_n, f_d_n, 1.0 / rate_hz)
+    s['sim_time_s'] = float(series['t_s'].size / rate_hz)
+    s['phase_events'] = [[t, n] for t, n in events]
+    s['cycle_completed'] = any(n == 'RETRACT' for _, n in events)
+    return s
+
+
+def restore_main(argv: list[str] | None = None) -> int:
+    """``stage_bag_restore BAG``: make a bag cut short by SIGKILL readable again."""
+    ap = argparse.ArgumentParser(prog='stage_bag_restore', description=restore_main.__doc__)
+    ap.add_argument('bag', help='bag directory')
+    args = ap.parse_args(argv)
+    try:
+        counts = restore_bag(args.bag)
+    except (OSError, ValueError) as exc:
+        print(f'stage_bag_restore: error: {exc}', file=sys.stderr)
+        return 2
+    print(f'restored {args.bag}: {sum(counts.values())} messages on {len(counts)} topics')
+    return 0

@@ -1,0 +1,220 @@
+"""``stage_recorder``: records every stage topic into a rosbag2 bag (MCAP or SQLite3).
+
+Messages are stored as the serialized bytes that arrive (raw subscriptions), under their
+real type names with the message definitions and RIHS01 hashes of ROS 2 Jazzy (from the
+``rosbags`` type store), so ``ros2 bag info``/``ros2 bag play`` and the ``rosbags`` and
+``mcap`` libraries read the bag. A message's bag timestamp is its header stamp (the sample
+time; ``/clock``: the clock value), so a lockstep bag is deterministic.
+
+Nothing is lost:
+
+* SIGINT / SIGTERM (or the end of the run): the bag is closed complete (index, summary,
+  ``metadata.yaml``). The writer is never left through an exception, which would make
+  ``rosbags`` abort the bag.
+* SIGKILL: every ``flush_period_s`` (0.5 s) the pending MCAP chunk is written out and the
+  file flushed, or the SQLite3 transaction committed; what the kill loses is at most that.
+  ``stage_bag_restore BAG`` then rebuilds a complete bag from what is on disk.
+
+The parameters of the stage's nodes at the start of the run are saved as ``params.yaml``
+in the bag directory, a params file that ``--params-file`` accepts.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import struct
+import time
+
+from diagnostic_msgs.msg import DiagnosticArray
+from geometry_msgs.msg import PointStamped, Vector3Stamped, WrenchStamped
+from rcl_interfaces.srv import GetParameters, ListParameters
+from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+from rosgraph_msgs.msg import Clock
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Header
+from trajectory_msgs.msg import JointTrajectory
+import yaml
+
+from .common import declare_extra, run_nodes, SAMPLE_QOS
+from .param_tool import from_parameter_value
+
+__all__ = ['StageRecorder', 'main', 'TOPICS']
+
+#: (relative topic, message class, ROS type name, kind): kind 'sample' (every control
+#: sample), 'latched' (transient local) or 'other'.
+TOPICS = [
+    ('position', PointStamped, 'geometry_msgs/msg/PointStamped', 'sample'),
+    ('force', WrenchStamped, 'geometry_msgs/msg/WrenchStamped', 'sample'),
+    ('ground_truth/joint_states', JointState, 'sensor_msgs/msg/JointState', 'sample'),
+    ('control_effort', WrenchStamped, 'geometry_msgs/msg/WrenchStamped', 'sample'),
+    ('voltage', Vector3Stamped, 'geometry_msgs/msg/Vector3Stamped', 'sample'),
+    ('controller_state', JointState, 'sensor_msgs/msg/JointState', 'sample'),
+    ('reference/position', JointTrajectory, 'trajectory_msgs/msg/JointTrajectory', 'latched'),
+    ('reference/force', JointTrajectory, 'trajectory_msgs/msg/JointTrajectory', 'latched'),
+    ('mode', Header, 'std_msgs/msg/Header', 'latched'),
+    ('phase', Header, 'std_msgs/msg/Header', 'latched'),
+    ('/diagnostics', DiagnosticArray, 'diagnostic_msgs/msg/DiagnosticArray', 'other'),
+    ('/clock', Clock, 'rosgraph_msgs/msg/Clock', 'sample'),
+]
+
+LATCHED_IN = QoSProfile(depth=100, durability=DurabilityPolicy.TRANSIENT_LOCAL,
+                        reliability=ReliabilityPolicy.RELIABLE)
+OTHER_IN = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)
+
+
+def stamp_of(data: bytes) -> int:
+    """Header stamp (ns) of a serialized message whose first field is a stamp or header.
+
+    CDR: a 4-byte encapsulation header, then int32 sec, uint32 nanosec (little endian for
+    encapsulation 0x0001, big endian for 0x0000).
+    """
+    fmt = '<iI' if data[1] == 1 else '>iI'
+    sec, nsec = struct.unpack_from(fmt, data, 4)
+    return sec * 1_000_000_000 + nsec
+
+
+class StageRecorder(Node):
+    """The recorder node (see the module docstring)."""
+
+    def __init__(self, **kwargs) -> None:
+        super().__init__('stage_recorder', **kwargs)
+        from rosbags.rosbag2 import StoragePlugin, Writer
+        from rosbags.typesys import get_typestore, Stores
+        self.path = declare_extra(self, 'bag_path', 'bag', 'directory of the bag to write '
+                                  '(must not exist)')
+        storage = declare_extra(self, 'storage', 'mcap', 'bag storage', choices=('mcap',
+                                                                                 'sqlite3'))
+        self.flush_s = declare_extra(self, 'flush_period_s', 0.5, 'write pending data to disk '
+                                     'this often: what a SIGKILL can lose [s]', 0.01, 60.0)
+        self.nodes = declare_extra(self, 'record_parameters_of',
+                                   ['nanocube_sim', 'pi_compensator', 'fp_controller',
+                                    'cell_task'], 'nodes whose parameters are saved')
+        self.storage_name = storage
+        store = get_typestore(Stores.ROS2_JAZZY)
+        plugin = StoragePlugin.MCAP if storage == 'mcap' else StoragePlugin.SQLITE3
+        self.writer = Writer(self.path, version=9, storage_plugin=plugin)
+        self.writer.open()
+        self.connections = {}
+        self.counts: dict[str, int] = {}
+        self.last_stamp: dict[str, int] = {}
+        self.gaps: dict[str, int] = {}
+        self.dt_ns = int(round(1e9 / declare_extra(self, 'control_rate_hz', 1000.0,
+                                                   'control rate [Hz]', 1.0, 20000.0)))
+        for topic, cls, type_name, kind in TOPICS:
+            sub = self.create_subscription(
+                cls, topic, lambda data, t=topic: self.on_message(t, data),
+                {'sample': SAMPLE_QOS, 'latched': LATCHED_IN}.get(kind, OTHER_IN), raw=True)
+            full = sub.topic_name
+            msgdef, _ = store.generate_msgdef(type_name, ros_version=2)
+            self.connections[topic] = self.writer.add_connection(
+                full, type_name, msgdef=msgdef, rihs01=store.hash_rihs01(type_name))
+            self.counts[topic] = 0
+            self.gaps[topic] = 0
+        self.sample_topics = {t for t, _, _, k in TOPICS if k == 'sample'}
+        self._closed = False
+        self._last_flush = time.monotonic()
+        self._params_saved = False
+        self._param_futures = {}
+        self.create_timer(self.flush_s, self.flush)
+        self.create_timer(0.5, self.collect_parameters)
+        self.get_logger().info(f'recording {len(TOPICS)} topics into {self.path} ({storage})')
+
+    # -- recording ----------------------------------------------------------------------------
+    def on_message(self, topic: str, data: bytes) -> None:
+        """Store the bytes as they came."""
+        if self._closed:
+            return
+        try:
+            stamp = stamp_of(data)
+        except (struct.error, IndexError):
+            stamp = time.time_ns()
+        if topic in self.sample_topics:
+            last = self.last_stamp.get(topic)
+            if last is not None and stamp > last + self.dt_ns * 3 // 2:
+                self.gaps[topic] += (stamp - last) // self.dt_ns - 1
+            if last is None or stamp > last:
+                self.last_stamp[topic] = stamp
+        self.writer.write(self.connections[topic], stamp, data)
+        self.counts[topic] += 1
+
+    def flush(self) -> None:
+        """Put everything received so far on disk (bounded loss on SIGKILL)."""
+        if self._closed:
+            return
+        storage = self.writer.storage
+        if self.storage_name == 'mcap':
+            if storage.chunk.bio.tell():
+                storage.close_chunk()
+            storage.bio.flush()
+            os.fsync(storage.bio.fileno())
+        else:
+            storage.conn.commit()
+        self._last_flush = time.monotonic()
+
+    # -- parameters ---------------------------------------------------------------------------
+    def collect_parameters(self) -> None:
+        """Ask each node for its parameters once it is up; save them as params.yaml."""
+        if self._params_saved:
+            return
+        for name in self.nodes:
+            if name in self._param_futures:
+                continue
+            lister = self.create_client(ListParameters, f'/{name}/list_parameters')
+            if not lister.service_is_ready():
+                self.destroy_client(lister)
+                continue
+            self._param_futures[name] = ('list', lister, lister.call_async(
+                ListParameters.Request()), None)
+        done = {}
+        for name, (stage, client, future, names) in list(self._param_futures.items()):
+            if stage == 'list' and future.done():
+                names = sorted(future.result().result.names)
+                getter = self.create_client(GetParameters, f'/{name}/get_parameters')
+                self._param_futures[name] = ('get', getter, getter.call_async(
+                    GetParameters.Request(names=names)), names)
+            elif stage == 'get' and future.done():
+                values = [from_parameter_value(v) for v in future.result().values]
+                done[name] = dict(zip(names, values))
+        self._params = getattr(self, '_params', {})
+        self._params.update(done)
+        if len(self._params) == len(self.nodes):
+            self.save_parameters()
+
+    def save_parameters(self) -> None:
+        """params.yaml: one section per node, as ``--params-file`` wants it."""
+        doc = {}
+        for node, values in self._params.items():
+            nested: dict = {}
+            for key, value in values.items():
+                parts = key.split('.')
+                cur = nested
+                for part in parts[:-1]:
+                    cur = cur.setdefault(part, {})
+                cur[parts[-1]] = value
+            doc[node] = {'ros__parameters': nested}
+        with open(os.path.join(self.path, 'params.yaml'), 'w', encoding='utf-8') as handle:
+            handle.write('# Parameters of every node at the start of the run (SI units).\n')
+            yaml.safe_dump(doc, handle, sort_keys=True)
+        self._params_saved = True
+        self.get_logger().info(f'saved the parameters of {len(doc)} nodes')
+
+    # -- closing ------------------------------------------------------------------------------
+    def shutdown(self) -> None:
+        """Close the bag complete (called by the runner on SIGINT/SIGTERM or at the end)."""
+        if self._closed:
+            return
+        self._closed = True
+        self.writer.close()
+        report = {'counts': self.counts, 'gaps': self.gaps, 'storage': self.storage_name,
+                  'parameters_saved': self._params_saved}
+        with open(os.path.join(self.path, 'recording.json'), 'w', encoding='utf-8') as handle:
+            json.dump(report, handle, indent=2)
+        print(f'stage_recorder: closed {self.path}: {sum(self.counts.values())} messages, '
+              f'{sum(self.gaps.values())} missing samples', flush=True)
+
+
+def main(args=None) -> int:
+    """Entry point of ``stage_recorder``."""
+    return run_nodes('stage_recorder', [StageRecorder], args)
