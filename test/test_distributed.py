@@ -77,3 +77,33 @@ def test_realtime_run_completes_and_counts(tmp_path):
     assert s['cycle_completed']
     # real time on a loaded 2-core machine: figures are looser than lockstep's
     assert s['force_error_max_n'] <= PAPER_FORCE_N
+
+
+def test_the_run_is_recorded_whole_and_reported(lockstep_run):
+    from mcap.reader import make_reader
+
+    from piezo_fp_control.bagtools import bag_counts
+    out, _ = lockstep_run
+    bag = out / 'bag'
+    counts = bag_counts(bag)
+    received = json.loads((bag / 'recording.json').read_text())
+    assert sum(received['gaps'].values()) == 0
+    with open(next(bag.glob('*.mcap')), 'rb') as handle:
+        via_mcap = {}
+        for _, channel, _ in make_reader(handle).iter_messages():
+            via_mcap[channel.topic] = via_mcap.get(channel.topic, 0) + 1
+    assert via_mcap == {k: v for k, v in counts.items() if v}
+    for topic in ('/position', '/force', '/voltage', '/control_effort', '/controller_state',
+                  '/ground_truth/joint_states', '/clock', '/phase', '/mode',
+                  '/reference/position', '/reference/force', '/diagnostics'):
+        assert counts.get(topic, 0) > 0, topic
+    run = json.loads((out / 'summary.json').read_text())
+    samples = round(run['sim_time_s'] * 1000)
+    assert counts['/position'] >= samples            # everything up to the end of the cycle
+    from_bag = json.loads((out / 'report' / 'summary.json').read_text())
+    for key in ('position_error_max_m', 'force_error_max_n', 'contact_overshoot_pct',
+                'mode_switches', 'reference_jump_max_m', 'voltage_step_at_switch_max_v'):
+        assert from_bag[key] == run[key], key
+    for fig in ('position', 'force', 'errors', 'hysteresis'):
+        for ext in ('png', 'svg'):
+            assert (out / 'report' / f'{fig}.{ext}').stat().st_size > 1000

@@ -1,0 +1,780 @@
+"""Benchmark of the real-time control loop: a bare rclpy ring against our nodes.
+
+Three configurations, each at every control rate (default 200, 500 and 1000 Hz) for a fixed
+time (``--duration``, default 10 s) after a warm-up (``--warmup``, default 2 s):
+
+* ``bare ring``: the same hops as our loop in 3 processes with no control code (this script
+  run with ``--role stage|controller|compensator``): a timer-driven stage publishes
+  ``position`` (PointStamped) and ``force`` (WrenchStamped) stamped with the sample time; a
+  controller answers each complete pair with ``control_effort`` (WrenchStamped, same stamp); a
+  compensator answers each effort with ``voltage`` (Vector3Stamped, same stamp).
+* ``nodes, separate processes``: ``nanocube_sim``, ``fp_controller`` and ``pi_compensator``,
+  each its own process, ``clock_mode: realtime``.
+* ``nodes, one process``: the same nodes in one ``fp_stack`` process, on one executor.
+
+Figures, all from the stage's side: samples (ticks) in the measured window, the fraction of
+them whose previous command had not arrived by the tick (late), and the sensor -> voltage
+latency (wall time from publishing a sample to receiving the voltage with its stamp). For our
+nodes they come from the stage's ``/diagnostics`` (counters: difference of two messages,
+warm-up excluded; latency percentiles: the stage's own, over its last <= 20000 answered
+samples). The bare stage computes the very same figures the same way, so the two compare.
+
+Every configuration runs on its own ``ROS_DOMAIN_ID`` (``--domain-base`` + index) with
+``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST``; every process started here is stopped by its PID
+(SIGINT, then SIGKILL) whatever happens. Nothing downloads.
+
+Usage::
+
+    scripts/benchmark_realtime.sh [--rates 200,500,1000] [--duration 10] [--json FILE]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import platform
+import shutil
+import signal
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+VENV_BIN = os.path.join(ROOT, '.venv', 'bin')
+CONFIG = os.path.join(ROOT, 'config')
+
+CONFIGS = {
+    'bare': 'bare ring',
+    'separate': 'nodes, separate processes',
+    'one': 'nodes, one process',
+}
+TARGET_LATENCY_RATIO = 1.3        # separate processes vs the bare ring, p50 and p99
+TARGET_LATE_PCT_ONE_1KHZ = 0.1    # one process, at 1 kHz
+DIAG_WINDOW = 20000               # the stage node's latency window (stage_node.py)
+
+
+# =============================================================================================
+# Shared helpers
+# =============================================================================================
+
+def percentiles(latencies: list[float]) -> tuple[float | None, float | None]:
+    """p50 and p99 exactly as ``nanocube_sim`` computes them on ``/diagnostics``."""
+    if not latencies:
+        return None, None
+    lat = sorted(latencies)
+    return lat[len(lat) // 2], lat[int(0.99 * (len(lat) - 1))]
+
+
+def _qos_input():
+    from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+    return QoSProfile(reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST,
+                      depth=1, durability=DurabilityPolicy.VOLATILE)
+
+
+def _qos_output(depth: int):
+    from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+    return QoSProfile(reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST,
+                      depth=depth, durability=DurabilityPolicy.VOLATILE)
+
+
+def _executor():
+    try:
+        from rclpy.experimental import EventsExecutor
+        return EventsExecutor(), 'events'
+    except ImportError:
+        from rclpy.executors import SingleThreadedExecutor
+        return SingleThreadedExecutor(), 'single'
+
+
+def _stamp_ns(stamp) -> int:
+    return stamp.sec * 1_000_000_000 + stamp.nanosec
+
+
+# =============================================================================================
+# The bare ring (one role per process)
+# =============================================================================================
+
+def role_stage(opts) -> int:
+    """Timer-driven stage: publish position and force, time the voltage that answers."""
+    from builtin_interfaces.msg import Time
+    from geometry_msgs.msg import PointStamped, Vector3Stamped, WrenchStamped
+    import rclpy
+    from rclpy.clock import Clock, ClockType
+    from rclpy.executors import ExternalShutdownException
+    from rclpy.task import Future
+
+    rclpy.init()
+    node = rclpy.create_node('bare_stage')
+    ex, kind = _executor()
+    ex.add_node(node)
+    pub_pos = node.create_publisher(PointStamped, 'position', _qos_output(opts.pub_depth))
+    pub_force = node.create_publisher(WrenchStamped, 'force', _qos_output(opts.pub_depth))
+    dt_ns = int(round(1e9 / opts.rate))
+    st = {'k': 0, 'answered': True, 'current_ns': -1, 'sent': 0.0}
+    ticks: list[float] = []           # wall time of every tick
+    late: list[bool] = []             # the previous sample unanswered at that tick
+    answers: list[tuple[float, float]] = []   # (sent wall time, latency)
+    msg_pos, msg_force = PointStamped(), WrenchStamped()
+    done = Future()
+    end_at = [math.inf]
+
+    def on_voltage(msg) -> None:
+        now = time.monotonic()
+        if st['answered'] or _stamp_ns(msg.header.stamp) != st['current_ns']:
+            return
+        st['answered'] = True
+        answers.append((st['sent'], now - st['sent']))
+        if len(answers) == 1:
+            end_at[0] = st['sent'] + opts.warmup + opts.duration
+
+    def on_tick() -> None:
+        now = time.monotonic()
+        if now >= end_at[0]:
+            if not done.done():
+                done.set_result(True)
+            return
+        ticks.append(now)
+        late.append(st['k'] > 0 and not st['answered'])
+        st['k'] += 1
+        ns = st['k'] * dt_ns
+        stamp = Time(sec=ns // 1_000_000_000, nanosec=ns % 1_000_000_000)
+        msg_pos.header.stamp = stamp
+        msg_pos.point.x = 1e-6
+        pub_pos.publish(msg_pos)
+        msg_force.header.stamp = stamp
+        msg_force.wrench.force.x = 0.0
+        pub_force.publish(msg_force)
+        st['sent'] = time.monotonic()
+        st['current_ns'] = ns
+        st['answered'] = False
+
+    node.create_subscription(Vector3Stamped, 'voltage', on_voltage, _qos_input())
+    code = 0
+    try:
+        deadline = time.monotonic() + opts.discovery_timeout
+        while not (node.count_subscribers('position') and node.count_subscribers('force')
+                   and node.count_publishers('voltage')):
+            if time.monotonic() > deadline:
+                print('bare stage: peers not discovered', file=sys.stderr)
+                return 3
+            ex.spin_once(timeout_sec=0.05)
+        settle = time.monotonic() + 0.5       # let the matching finish both ways
+        while time.monotonic() < settle:
+            ex.spin_once(timeout_sec=0.05)
+        node.create_timer(1.0 / opts.rate, on_tick,
+                          clock=Clock(clock_type=ClockType.STEADY_TIME))
+        ex.spin_until_future_complete(done, timeout_sec=opts.discovery_timeout + opts.warmup
+                                      + opts.duration + 10.0)
+        if not answers:
+            print('bare stage: no voltage ever answered', file=sys.stderr)
+            return 4
+        t_first = answers[0][0]
+        w0, w1 = t_first + opts.warmup, t_first + opts.warmup + opts.duration
+        in_win = [i for i, t in enumerate(ticks) if w0 <= t < w1]
+        n_late = sum(1 for i in in_win if late[i])
+        since_first = [lat for sent, lat in answers if sent < w1][-DIAG_WINDOW:]
+        window_only = [lat for sent, lat in answers if w0 <= sent < w1]
+        p50, p99 = percentiles(since_first)
+        w50, w99 = percentiles(window_only)
+        result = {'executor': kind, 'samples': len(in_win), 'late_commands': n_late,
+                  'answered': len(window_only), 'latency_p50_s': p50, 'latency_p99_s': p99,
+                  'window_latency_p50_s': w50, 'window_latency_p99_s': w99,
+                  'window_s': (ticks[in_win[-1]] - ticks[in_win[0]]) if in_win else 0.0}
+        with open(opts.result, 'w', encoding='utf-8') as handle:
+            json.dump(result, handle)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        code = 130
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown()
+    return code
+
+
+def role_relay(opts) -> int:
+    """The bare controller (position + force -> effort) or compensator (effort -> voltage)."""
+    from geometry_msgs.msg import PointStamped, Vector3Stamped, WrenchStamped
+    import rclpy
+    from rclpy.executors import ExternalShutdownException
+
+    rclpy.init()
+    node = rclpy.create_node(f'bare_{opts.role}')
+    ex, _ = _executor()
+    ex.add_node(node)
+    if opts.role == 'controller':
+        pub = node.create_publisher(WrenchStamped, 'control_effort', _qos_output(opts.pub_depth))
+        out = WrenchStamped()
+        st = {'pos': -1, 'force': -1, 'last': -1}
+
+        def answer(stamp, ns) -> None:
+            if st['pos'] == ns and st['force'] == ns and ns != st['last']:
+                st['last'] = ns
+                out.header.stamp = stamp
+                pub.publish(out)
+
+        def on_position(msg) -> None:
+            ns = _stamp_ns(msg.header.stamp)
+            st['pos'] = ns
+            answer(msg.header.stamp, ns)
+
+        def on_force(msg) -> None:
+            ns = _stamp_ns(msg.header.stamp)
+            st['force'] = ns
+            answer(msg.header.stamp, ns)
+
+        node.create_subscription(PointStamped, 'position', on_position, _qos_input())
+        node.create_subscription(WrenchStamped, 'force', on_force, _qos_input())
+    else:
+        pub = node.create_publisher(Vector3Stamped, 'voltage', _qos_output(opts.pub_depth))
+        out = Vector3Stamped()
+
+        def on_effort(msg) -> None:
+            out.header.stamp = msg.header.stamp
+            out.vector.x = 10.0
+            pub.publish(out)
+
+        node.create_subscription(WrenchStamped, 'control_effort', on_effort, _qos_input())
+    try:
+        ex.spin()
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown()
+    return 0
+
+
+# =============================================================================================
+# The driver
+# =============================================================================================
+
+class Interrupted(Exception):
+    """SIGTERM or SIGINT to the benchmark: stop everything, then leave."""
+
+
+_SIGNALS = {'protected': 0, 'pending': None}
+
+
+class _Protected:
+    """While inside, a SIGINT/SIGTERM is held back (raised on leaving): starting and stopping
+    processes is never cut in the middle.
+    """
+
+    def __enter__(self) -> None:
+        _SIGNALS['protected'] += 1
+
+    def __exit__(self, *exc) -> None:
+        _SIGNALS['protected'] -= 1
+        if not _SIGNALS['protected'] and _SIGNALS['pending'] and exc[0] is None:
+            name, _SIGNALS['pending'] = _SIGNALS['pending'], None
+            raise Interrupted(name)
+
+
+def _on_signal(signum, frame) -> None:
+    name = signal.Signals(signum).name
+    if _SIGNALS['protected']:
+        _SIGNALS['pending'] = name
+        return
+    raise Interrupted(name)
+
+
+class Processes:
+    """Processes started by the benchmark; every one is stopped by its PID."""
+
+    def __init__(self, logdir: str, env: dict[str, str]) -> None:
+        self.logdir = logdir
+        self.env = env
+        self.procs: list[tuple[str, subprocess.Popen, str]] = []
+
+    def start(self, name: str, argv: list[str]) -> subprocess.Popen:
+        """Start ``argv``, output to ``<logdir>/<name>.log``."""
+        log = os.path.join(self.logdir, f'{name}.log')
+        with _Protected(), open(log, 'wb') as handle:
+            proc = subprocess.Popen(argv, stdout=handle, stderr=subprocess.STDOUT,
+                                    stdin=subprocess.DEVNULL, env=self.env, cwd=ROOT,
+                                    start_new_session=True)
+            self.procs.append((name, proc, log))
+        return proc
+
+    def check_alive(self, except_for: subprocess.Popen | None = None) -> None:
+        """Raise (with the log's tail) if a process ended on its own."""
+        for name, proc, log in self.procs:
+            if proc is not except_for and proc.poll() is not None:
+                raise RuntimeError(f'{name} exited with status {proc.returncode}: '
+                                   f'{tail(log)}')
+
+    def stop_all(self, timeout_s: float = 5.0) -> None:
+        """SIGINT every process, SIGKILL what is left after ``timeout_s``, reap them all."""
+        with _Protected():
+            self._stop_all(timeout_s)
+
+    def _stop_all(self, timeout_s: float) -> None:
+        for _, proc, _ in self.procs:
+            if proc.poll() is None:
+                try:
+                    proc.send_signal(signal.SIGINT)
+                except ProcessLookupError:
+                    pass
+        deadline = time.monotonic() + timeout_s
+        for _, proc, _ in self.procs:
+            try:
+                proc.wait(timeout=max(0.0, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                pass
+        for _, proc, _ in self.procs:
+            if proc.poll() is None:
+                try:
+                    proc.kill()
+                except ProcessLookupError:
+                    pass
+                try:
+                    proc.wait(timeout=5.0)
+                except subprocess.TimeoutExpired:
+                    pass
+        self.procs = [(n, p, log) for n, p, log in self.procs if p.poll() is None]
+        if self.procs:
+            pids = ', '.join(f'{n} ({p.pid})' for n, p, _ in self.procs)
+            print(f'[bench] warning: could not stop {pids}', file=sys.stderr)
+
+
+def tail(path: str, lines: int = 6) -> str:
+    """The last lines of a log, on one line."""
+    try:
+        with open(path, encoding='utf-8', errors='replace') as handle:
+            text = handle.read().strip().splitlines()[-lines:]
+    except OSError:
+        return '(no log)'
+    return ' | '.join(text) or '(empty log)'
+
+
+class DiagMonitor:
+    """Collects the stage's ``nanocube_sim: loop`` status from ``/diagnostics`` (1 Hz)."""
+
+    def __init__(self, domain_id: int) -> None:
+        from diagnostic_msgs.msg import DiagnosticArray
+        import rclpy
+        from rclpy.context import Context
+        from rclpy.executors import SingleThreadedExecutor
+        from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+        from rclpy.signals import SignalHandlerOptions
+
+        self._rclpy = rclpy
+        self.ctx = Context()
+        rclpy.init(context=self.ctx, domain_id=domain_id,
+                   signal_handler_options=SignalHandlerOptions.NO)
+        self.node = rclpy.create_node('benchmark_monitor', context=self.ctx)
+        self.lock = threading.Lock()
+        self.items: list[tuple[float, dict[str, str]]] = []
+        qos = QoSProfile(reliability=ReliabilityPolicy.RELIABLE,
+                         history=HistoryPolicy.KEEP_LAST, depth=10)
+        self.node.create_subscription(DiagnosticArray, '/diagnostics', self._on_diag, qos)
+        self.ex = SingleThreadedExecutor(context=self.ctx)
+        self.ex.add_node(self.node)
+        self._stop = False
+        self.thread = threading.Thread(target=self._spin, daemon=True)
+        self.thread.start()
+
+    def _on_diag(self, msg) -> None:
+        now = time.monotonic()
+        for status in msg.status:
+            if status.name == 'nanocube_sim: loop':
+                with self.lock:
+                    self.items.append((now, {kv.key: kv.value for kv in status.values}))
+
+    def _spin(self) -> None:
+        while not self._stop and self.ctx.ok():
+            try:
+                self.ex.spin_once(timeout_sec=0.1)
+            except Exception:                 # context shut down under us
+                break
+
+    def first_after(self, t: float, need_latency: bool = False):
+        """The first status received at or after monotonic time ``t``, or None."""
+        with self.lock:
+            for recv, values in self.items:
+                if recv >= t and (not need_latency or 'latency_p50_s' in values):
+                    return recv, values
+        return None
+
+    def close(self) -> None:
+        """Stop the spin thread and the context."""
+        self._stop = True
+        self.thread.join(timeout=3.0)
+        try:
+            self.ex.shutdown(timeout_sec=1.0)
+            self.node.destroy_node()
+        finally:
+            self._rclpy.try_shutdown(context=self.ctx)
+
+
+def _wait_for(procs: Processes, what: str, timeout_s: float, probe):
+    """Poll ``probe()`` until it returns something, checking the processes stay up."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        got = probe()
+        if got is not None:
+            return got
+        procs.check_alive()
+        if time.monotonic() > deadline:
+            raise RuntimeError(f'timed out after {timeout_s:g} s waiting for {what}')
+        time.sleep(0.05)
+
+
+def write_params(workdir: str, rate: float) -> str:
+    """The override params file (passed LAST) for our nodes at ``rate``."""
+    period = 1.0 / rate
+    eps = max(0.003, 3.0 * period)            # observer stable: g1 = 2/3, g2 = 1/9 at 3 T
+    spline = max(0.05, 2.0 * period)
+    g1, g2 = 2.0 * period / eps, (period / eps) ** 2
+    assert g1 < 2 and g2 < 4 - 2 * g1, (g1, g2)
+    text = f"""# written by scripts/benchmark_realtime.py
+/**:
+  ros__parameters:
+    control_rate_hz: {rate!r}
+    use_sim_time: false
+nanocube_sim:
+  ros__parameters:
+    clock_mode: realtime
+    use_sim_time: false
+    publish_ground_truth: false
+fp_controller:
+  ros__parameters:
+    clock_mode: realtime
+    use_sim_time: false
+    publish_state: false
+    observer_epsilon_s: {eps!r}
+    spline_duration_s: {spline!r}
+pi_compensator:
+  ros__parameters:
+    clock_mode: realtime
+    use_sim_time: false
+"""
+    path = os.path.join(workdir, f'bench_{rate:g}hz.yaml')
+    with open(path, 'w', encoding='utf-8') as handle:
+        handle.write(text)
+    return path
+
+
+def run_bare(opts, rate: float, procs: Processes, workdir: str) -> dict:
+    """The bare ring at ``rate``: three processes of this script."""
+    me = [sys.executable, os.path.abspath(__file__)]
+    common = ['--rate', repr(rate), '--pub-depth', str(opts.bare_pub_depth)]
+    result = os.path.join(workdir, f'bare_{rate:g}hz.json')
+    procs.start('bare_compensator', me + ['--role', 'compensator'] + common)
+    procs.start('bare_controller', me + ['--role', 'controller'] + common)
+    stage = procs.start('bare_stage', me + ['--role', 'stage', '--warmup', repr(opts.warmup),
+                                            '--duration', repr(opts.duration), '--result',
+                                            result, '--discovery-timeout',
+                                            repr(opts.startup_timeout)] + common)
+    limit = opts.startup_timeout * 2 + opts.warmup + opts.duration + 15.0
+    deadline = time.monotonic() + limit
+    while stage.poll() is None:
+        procs.check_alive(except_for=stage)
+        if time.monotonic() > deadline:
+            raise RuntimeError(f'bare stage still running after {limit:g} s')
+        time.sleep(0.1)
+    if stage.returncode != 0 or not os.path.exists(result):
+        raise RuntimeError(f'bare stage exited with status {stage.returncode}: '
+                           f'{tail(os.path.join(procs.logdir, "bare_stage.log"))}')
+    with open(result, encoding='utf-8') as handle:
+        r = json.load(handle)
+    r['window_s'] = round(r['window_s'], 3)
+    return r
+
+
+def run_nodes(opts, kind: str, rate: float, procs: Processes, monitor: DiagMonitor,
+              weights: str) -> dict:
+    """Our nodes at ``rate``, as separate processes or in one ``fp_stack``."""
+    over = write_params(procs.logdir, rate)
+    common = os.path.join(CONFIG, 'common.yaml')
+
+    def files(*paths: str) -> list[str]:
+        out = []
+        for p in paths:
+            out += ['--params-file', p]
+        return out
+
+    cfg = {n: os.path.join(CONFIG, f'{n}.yaml')
+           for n in ('nanocube_sim', 'fp_controller', 'pi_compensator')}
+    if kind == 'separate':
+        procs.start('pi_compensator', [os.path.join(VENV_BIN, 'pi_compensator'), '--ros-args']
+                    + files(common, cfg['pi_compensator'], weights, over))
+        procs.start('fp_controller', [os.path.join(VENV_BIN, 'fp_controller'), '--ros-args']
+                    + files(common, cfg['fp_controller'], over))
+        time.sleep(1.0)          # the peers up before the stage's timer starts
+        procs.start('nanocube_sim', [os.path.join(VENV_BIN, 'nanocube_sim'), '--ros-args']
+                    + files(common, cfg['nanocube_sim'], over))
+    else:
+        procs.start('fp_stack', [os.path.join(VENV_BIN, 'fp_stack'), '--nodes',
+                                 'nanocube_sim,fp_controller,pi_compensator', '--ros-args']
+                    + files(common, cfg['nanocube_sim'], cfg['fp_controller'],
+                            cfg['pi_compensator'], weights, over))
+    # The loop runs once a diagnostics message carries a latency (a voltage answered).
+    t_loop, _ = _wait_for(procs, 'the loop to answer (stage diagnostics with a latency)',
+                          opts.startup_timeout + 5.0,
+                          lambda: monitor.first_after(0.0, need_latency=True))
+    t_a, a = _wait_for(procs, 'the diagnostics after the warm-up', opts.warmup + 10.0,
+                       lambda: monitor.first_after(t_loop + opts.warmup))
+    t_b, b = _wait_for(procs, 'the diagnostics at the end of the window', opts.duration + 10.0,
+                       lambda: monitor.first_after(t_a + opts.duration - 0.5))
+    procs.check_alive()
+
+    def diff(key: str) -> int:
+        return int(b.get(key, 0)) - int(a.get(key, 0))
+
+    samples = diff('samples')
+    return {'samples': samples, 'late_commands': diff('late_commands'),
+            'command_timeouts': diff('command_timeouts'),
+            'stale_commands': diff('stale_commands'),
+            'latency_p50_s': float(b['latency_p50_s']) if 'latency_p50_s' in b else None,
+            'latency_p99_s': float(b['latency_p99_s']) if 'latency_p99_s' in b else None,
+            'window_s': round(t_b - t_a, 3)}
+
+
+def make_weights(workdir: str, env: dict[str, str]) -> str:
+    """Identify the PI weights once (``simulate --out DIR --quiet``)."""
+    out = os.path.join(workdir, 'sim')
+    procs = Processes(workdir, env)
+    try:
+        proc = procs.start('simulate', [os.path.join(VENV_BIN, 'simulate'), '--out', out,
+                                        '--quiet'])
+        try:
+            proc.wait(timeout=600)
+        except subprocess.TimeoutExpired:
+            raise RuntimeError('simulate did not finish within 600 s') from None
+    finally:
+        procs.stop_all()
+    path = os.path.join(out, 'pi_weights.yaml')
+    if proc.returncode != 0 or not os.path.exists(path):
+        raise RuntimeError(f'simulate failed ({proc.returncode}): '
+                           f'{tail(os.path.join(workdir, "simulate.log"))}')
+    return path
+
+
+def check_installed() -> list[str]:
+    """Warn when the installed nodes ignore the parameters this benchmark relies on."""
+    warnings = []
+    try:
+        import importlib.util
+        for mod, param in (('piezo_fp_control.ros.stage_node', 'publish_ground_truth'),
+                           ('piezo_fp_control.ros.controller_node', 'publish_state')):
+            spec = importlib.util.find_spec(mod)
+            with open(spec.origin, encoding='utf-8') as handle:
+                if f"'{param}'" not in handle.read():
+                    warnings.append(f'installed {mod} has no parameter {param}: it still '
+                                    'publishes the extra topic (run scripts/setup_venv.sh)')
+    except Exception as exc:                  # not fatal: a warning only
+        warnings.append(f'could not check the installed package: {exc}')
+    return warnings
+
+
+def _us(value_s: float | None) -> str:
+    return '-' if value_s is None else f'{value_s * 1e6:.0f}'
+
+
+def _ratio(a: float | None, b: float | None) -> float | None:
+    return None if a is None or b is None or b <= 0 else a / b
+
+
+def report(rows: list[dict], rates: list[float]) -> tuple[str, list[dict]]:
+    """The table and the targets."""
+    by = {(r['config'], r['rate_hz']): r for r in rows}
+    for r in rows:
+        if r['config'] == 'separate' and 'error' not in r:
+            bare = by.get(('bare', r['rate_hz']), {})
+            r['p50_ratio_to_bare'] = _ratio(r.get('latency_p50_s'), bare.get('latency_p50_s'))
+            r['p99_ratio_to_bare'] = _ratio(r.get('latency_p99_s'), bare.get('latency_p99_s'))
+    head = (f'{"configuration":<27} {"rate Hz":>7} {"samples":>8} {"late %":>7} '
+            f'{"p50 us":>7} {"p99 us":>7} {"p50/bare":>8} {"p99/bare":>8}')
+    lines = [head, '-' * len(head)]
+    for r in rows:
+        name = CONFIGS[r['config']]
+        if 'error' in r:
+            lines.append(f'{name:<27} {r["rate_hz"]:>7g}  FAILED: {r["error"]}')
+            continue
+        ratios = [r.get('p50_ratio_to_bare'), r.get('p99_ratio_to_bare')]
+        rs = ['-' if x is None else f'{x:.2f}x' for x in ratios]
+        lines.append(f'{name:<27} {r["rate_hz"]:>7g} {r["samples"]:>8d} '
+                     f'{r["late_pct"]:>7.3f} {_us(r.get("latency_p50_s")):>7} '
+                     f'{_us(r.get("latency_p99_s")):>7} {rs[0]:>8} {rs[1]:>8}')
+    targets = []
+    for rate in rates:
+        r = by.get(('separate', rate))
+        if r is None or 'error' in r or None in (r.get('p50_ratio_to_bare'),
+                                                  r.get('p99_ratio_to_bare')):
+            met, detail = None, 'not measured'
+        else:
+            worst = max(r['p50_ratio_to_bare'], r['p99_ratio_to_bare'])
+            met = worst <= TARGET_LATENCY_RATIO
+            detail = (f'p50 {r["p50_ratio_to_bare"]:.2f}x, p99 {r["p99_ratio_to_bare"]:.2f}x '
+                      'of the bare ring')
+        targets.append({'target': f'separate processes within {TARGET_LATENCY_RATIO:g}x the '
+                                  f'bare ring latency (p50 and p99) at {rate:g} Hz',
+                        'met': met, 'detail': detail})
+    r = by.get(('one', 1000.0))
+    if r is None or 'error' in r:
+        met, detail = None, 'not measured (needs --rates with 1000)'
+    else:
+        met = r['late_pct'] < TARGET_LATE_PCT_ONE_1KHZ
+        detail = f'{r["late_pct"]:.3f} % late ({r["late_commands"]} of {r["samples"]})'
+    targets.append({'target': f'one process < {TARGET_LATE_PCT_ONE_1KHZ:g} % late at 1 kHz',
+                    'met': met, 'detail': detail})
+    lines += ['', 'targets:']
+    for t in targets:
+        flag = {True: 'MET    ', False: 'NOT MET', None: 'n/a    '}[t['met']]
+        lines.append(f'  [{flag}] {t["target"]}: {t["detail"]}')
+    return '\n'.join(lines), targets
+
+
+def driver(opts) -> int:
+    """Run every configuration at every rate, print the table."""
+    rates = []
+    for item in opts.rates:
+        rates += [float(x) for x in item.split(',') if x.strip()]
+    configs = [c.strip() for c in opts.configs.split(',') if c.strip()]
+    bad = [c for c in configs if c not in CONFIGS]
+    if bad or not rates or any(r <= 0 for r in rates):
+        print(f'benchmark_realtime: error: bad --configs {bad} or --rates {rates}',
+              file=sys.stderr)
+        return 2
+    for exe in ('nanocube_sim', 'fp_controller', 'pi_compensator', 'fp_stack', 'simulate'):
+        if not os.access(os.path.join(VENV_BIN, exe), os.X_OK):
+            print(f'benchmark_realtime: error: {VENV_BIN}/{exe} missing: run '
+                  'scripts/setup_venv.sh', file=sys.stderr)
+            return 2
+    signal.signal(signal.SIGTERM, _on_signal)
+    signal.signal(signal.SIGINT, _on_signal)
+    os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'   # the monitor, too
+    workdir = opts.workdir or tempfile.mkdtemp(prefix='piezo_bench_')
+    os.makedirs(workdir, exist_ok=True)
+    base_env = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST',
+                    PYTHONUNBUFFERED='1', RCUTILS_COLORIZED_OUTPUT='0')
+    for w in check_installed():
+        print(f'[bench] warning: {w}', file=sys.stderr)
+    print(f'[bench] {len(configs)} configurations x {len(rates)} rates, {opts.duration:g} s '
+          f'each after a {opts.warmup:g} s warm-up; {os.cpu_count()} CPUs, load average '
+          f'{" ".join(f"{x:.2f}" for x in os.getloadavg())}; logs in {workdir}', flush=True)
+    rows: list[dict] = []
+    failed = False
+    interrupted = False
+    load_before = os.getloadavg()
+    try:
+        weights = None
+        if any(c != 'bare' for c in configs):
+            weights = make_weights(workdir, base_env)
+        index = 0
+        for config in configs:
+            for rate in rates:
+                domain = opts.domain_base + index
+                index += 1
+                logdir = os.path.join(workdir, f'{config}_{rate:g}hz')
+                os.makedirs(logdir, exist_ok=True)
+                env = dict(base_env, ROS_DOMAIN_ID=str(domain))
+                procs = Processes(logdir, env)
+                monitor = None
+                row = {'config': config, 'configuration': CONFIGS[config], 'rate_hz': rate,
+                       'domain_id': domain}
+                print(f'[bench] {CONFIGS[config]} at {rate:g} Hz (ROS_DOMAIN_ID={domain}) ...',
+                      end='', flush=True)
+                t0 = time.monotonic()
+                try:
+                    if config == 'bare':
+                        row.update(run_bare(opts, rate, procs, logdir))
+                    else:
+                        monitor = DiagMonitor(domain)
+                        row.update(run_nodes(opts, config, rate, procs, monitor, weights))
+                    row['late_pct'] = (100.0 * row['late_commands'] / row['samples']
+                                       if row['samples'] else float('nan'))
+                    print(f' {row["samples"]} samples, {row["late_pct"]:.3f} % late, p50 '
+                          f'{_us(row["latency_p50_s"])} us, p99 {_us(row["latency_p99_s"])} us'
+                          f' ({time.monotonic() - t0:.0f} s)', flush=True)
+                except RuntimeError as exc:
+                    failed = True
+                    row['error'] = str(exc)
+                    print(f' FAILED: {exc}', flush=True)
+                finally:
+                    procs.stop_all()
+                    if monitor is not None:
+                        monitor.close()
+                rows.append(row)
+    except (Interrupted, KeyboardInterrupt) as exc:
+        interrupted = True
+        print(f'\n[bench] interrupted ({exc or "Ctrl-C"}): every process stopped',
+              file=sys.stderr)
+    except RuntimeError as exc:
+        failed = True
+        print(f'[bench] error: {exc}', file=sys.stderr)
+    finally:
+        signal.signal(signal.SIGINT, signal.SIG_DFL)
+    if interrupted:
+        return 130
+    table, targets = report(rows, rates)
+    print()
+    print(table)
+    print('\nlatency: sensor sample published -> voltage with its stamp received (stage wall '
+          "clock); percentiles over the stage's last <= 20000 answered samples, as "
+          'nanocube_sim reports them; samples and late over the window after the warm-up.')
+    if opts.json:
+        doc = {'settings': {'rates_hz': rates, 'duration_s': opts.duration,
+                            'warmup_s': opts.warmup, 'configs': configs,
+                            'bare_publisher_depth': opts.bare_pub_depth},
+               'machine': {'cpus': os.cpu_count(), 'platform': platform.platform(),
+                           'python': platform.python_version(),
+                           'load_average_before': load_before,
+                           'load_average_after': os.getloadavg()},
+               'results': rows, 'targets': targets}
+        with open(opts.json, 'w', encoding='utf-8') as handle:
+            json.dump(doc, handle, indent=2)
+        print(f'[bench] wrote {opts.json}')
+    if not failed and not opts.workdir and not opts.keep_logs:
+        shutil.rmtree(workdir, ignore_errors=True)
+    elif failed:
+        print(f'[bench] logs kept in {workdir}', file=sys.stderr)
+    return 1 if failed else 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point: the driver, or one role of the bare ring (``--role``)."""
+    ap = argparse.ArgumentParser(prog='benchmark_realtime',
+                                 description=__doc__.split('\n\n')[0])
+    ap.add_argument('--rates', nargs='+', default=['200,500,1000'],
+                    help='control rates in Hz, comma- or space-separated (default: '
+                         '200,500,1000)')
+    ap.add_argument('--duration', type=float, default=10.0,
+                    help='measured seconds per configuration and rate (default: 10)')
+    ap.add_argument('--warmup', type=float, default=2.0,
+                    help='seconds discarded after the loop first answers (default: 2)')
+    ap.add_argument('--configs', default='bare,separate,one',
+                    help='which configurations, comma-separated, from: bare, separate, one')
+    ap.add_argument('--json', metavar='FILE', help='also write the numbers to FILE')
+    ap.add_argument('--domain-base', type=int, default=200,
+                    help='ROS_DOMAIN_ID of the first configuration (then +1 each)')
+    ap.add_argument('--startup-timeout', type=float, default=30.0,
+                    help='seconds to wait for the processes to discover each other')
+    ap.add_argument('--workdir', help='keep params, weights and logs here (default: a temp '
+                                      'dir, removed unless something failed)')
+    ap.add_argument('--keep-logs', action='store_true', help='keep the temp dir')
+    ap.add_argument('--bare-pub-depth', type=int, default=1,
+                    help='publisher history depth of the bare ring (default: 1)')
+    # Internal: one process of the bare ring.
+    ap.add_argument('--role', choices=('stage', 'controller', 'compensator'),
+                    help=argparse.SUPPRESS)
+    ap.add_argument('--rate', type=float, default=1000.0, help=argparse.SUPPRESS)
+    ap.add_argument('--result', help=argparse.SUPPRESS)
+    ap.add_argument('--discovery-timeout', type=float, default=30.0, help=argparse.SUPPRESS)
+    ap.add_argument('--pub-depth', type=int, default=1, help=argparse.SUPPRESS)
+    opts = ap.parse_args(argv)
+    if opts.duration <= 0 or opts.warmup < 0:
+        ap.error('--duration must be > 0 and --warmup >= 0')
+    if opts.role == 'stage':
+        return role_stage(opts)
+    if opts.role:
+        return role_relay(opts)
+    return driver(opts)
+
+
+if __name__ == '__main__':
+    sys.exit(main())

@@ -1,0 +1,142 @@
+"""stage_recorder: a bag every reader opens, and what each stop signal keeps."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import time
+
+import pytest
+from rosutil import exe, params, Procs, ros_env
+
+from piezo_fp_control.bagtools import bag_counts, restore_bag
+from piezo_fp_control.config import load_params_files
+from piezo_fp_control.hysteresis import save_weights
+
+SAMPLE_TOPICS = ('/position', '/force', '/ground_truth/joint_states', '/control_effort',
+                 '/voltage', '/controller_state', '/clock')
+
+
+def stamps(bag, topic):
+    from rosbags.rosbag2 import Reader
+    with Reader(bag) as reader:
+        conns = [c for c in reader.connections if c.topic == topic]
+        return [t for _, t, _ in reader.messages(connections=conns)]
+
+
+def mcap_counts(path):
+    from mcap.reader import make_reader
+    counts = {}
+    mcap_file = [f for f in os.listdir(path) if f.endswith('.mcap')][0]
+    with open(os.path.join(path, mcap_file), 'rb') as handle:
+        for _, channel, _ in make_reader(handle).iter_messages():
+            counts[channel.topic] = counts.get(channel.topic, 0) + 1
+    return counts
+
+
+@pytest.fixture
+def loop(tmp_path, identified):
+    """Stage, compensator and controller running lockstep (holding position), no task."""
+    weights = tmp_path / 'w.yaml'
+    save_weights(str(weights), identified[0].model)
+    env = ros_env()
+    with Procs(env) as procs:
+        procs.start('pi_compensator', '--ros-args',
+                    *params('pi_compensator.yaml', str(weights)))
+        procs.start('fp_controller', '--ros-args', *params('fp_controller.yaml'))
+        time.sleep(1.0)
+        procs.start('nanocube_sim', '--ros-args', *params('nanocube_sim.yaml'))
+        time.sleep(2.0)                                # discovery, and the loop runs
+        yield procs, env
+
+
+def record(loop, tmp_path, storage, sig, seconds=4.0):
+    procs, env = loop
+    bag = tmp_path / f'bag_{storage}'
+    cfg = tmp_path / f'rec_{storage}.yaml'
+    cfg.write_text(f'stage_recorder:\n  ros__parameters:\n    bag_path: {bag}\n'
+                   f'    storage: {storage}\n    record_parameters_of: [nanocube_sim, '
+                   'fp_controller, pi_compensator]\n')
+    rec = subprocess.Popen([exe('stage_recorder'), '--ros-args', *params(str(cfg))], env=env,
+                           stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    procs.procs.append(rec)
+    time.sleep(seconds)
+    t_kill = time.monotonic()
+    rec.send_signal(sig)
+    rec.wait(timeout=20)
+    return bag, rec, t_kill
+
+
+@pytest.mark.parametrize('storage, sig', [('mcap', signal.SIGINT), ('sqlite3', signal.SIGTERM),
+                                          ('mcap', signal.SIGTERM)])
+def test_clean_stop_closes_a_complete_bag(loop, tmp_path, storage, sig):
+    bag, rec, _ = record(loop, tmp_path, storage, sig)
+    out = rec.stdout.read()
+    assert rec.returncode == 0, out
+    assert (bag / 'metadata.yaml').exists()
+    counts = bag_counts(bag)
+    assert counts['/position'] > 500                   # it recorded the running loop
+    for topic in SAMPLE_TOPICS:                       # and lost nothing in between
+        s = stamps(bag, topic)
+        assert len(set(s)) == round((max(s) - min(s)) / 1e6) + 1, topic
+    if storage == 'mcap':
+        assert mcap_counts(bag) == {k: v for k, v in counts.items() if v}
+    saved = load_params_files([str(bag / 'params.yaml')])
+    assert {'nanocube_sim', 'fp_controller', 'pi_compensator'} <= set(saved)
+    assert saved['fp_controller']['f_f2p_n'] == 0.017
+
+
+@pytest.mark.parametrize('storage', ['mcap', 'sqlite3'])
+def test_sigkill_loses_at_most_a_second_and_the_bag_is_restored(loop, tmp_path, storage):
+    from geometry_msgs.msg import PointStamped
+    import rclpy
+    from rclpy.context import Context
+    from rclpy.executors import SingleThreadedExecutor
+
+    from piezo_fp_control.ros.common import SAMPLE_QOS
+    procs, env = loop
+    ctx = Context()
+    rclpy.init(context=ctx, domain_id=int(env['ROS_DOMAIN_ID']))
+    node = rclpy.create_node('watch', context=ctx)
+    seen = []
+    node.create_subscription(PointStamped, 'position',
+                             lambda m: seen.append((time.monotonic(), m.header.stamp.sec * 10 ** 9
+                                                    + m.header.stamp.nanosec)), SAMPLE_QOS)
+    ex = SingleThreadedExecutor(context=ctx)
+    ex.add_node(node)
+    try:
+        deadline = time.monotonic() + 10
+        while not seen and time.monotonic() < deadline:
+            ex.spin_once(timeout_sec=0.05)
+        bag, rec, t_kill = None, None, None
+        procs_list = procs.procs
+        cfg = tmp_path / 'rec.yaml'
+        bag = tmp_path / f'kill_{storage}'
+        cfg.write_text(f'stage_recorder:\n  ros__parameters:\n    bag_path: {bag}\n'
+                       f'    storage: {storage}\n    record_parameters_of: [nanocube_sim]\n')
+        rec = subprocess.Popen([exe('stage_recorder'), '--ros-args', *params(str(cfg))],
+                               env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        procs_list.append(rec)
+        end = time.monotonic() + 3.0
+        while time.monotonic() < end:
+            ex.spin_once(timeout_sec=0.01)
+        rec.kill()
+        t_kill = time.monotonic()
+        rec.wait(timeout=10)
+        for _ in range(20):
+            ex.spin_once(timeout_sec=0.01)
+    finally:
+        ex.shutdown()
+        node.destroy_node()
+        rclpy.try_shutdown(context=ctx)
+    assert not (bag / 'metadata.yaml').exists()       # the kill left it unfinished
+    counts = restore_bag(bag)
+    assert (bag / 'metadata.yaml').exists() and bag_counts(bag)['/position'] > 0
+    last_recorded = max(stamps(bag, '/position'))
+    # what the stage had published when the recorder died, by the watcher's clock
+    published_by_kill = max(s for w, s in seen if w <= t_kill)
+    wall_of_last = min(w for w, s in seen if s >= last_recorded)
+    lost_wall = t_kill - wall_of_last
+    assert published_by_kill >= last_recorded
+    assert lost_wall <= 1.0, (lost_wall, counts)
