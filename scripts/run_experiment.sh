@@ -174,6 +174,16 @@ for i in "${!PIDS[@]}"; do
 done
 stop_all                     # SIGINT: the recorder closes the bag complete
 if [ -f "$OUT/summary.json" ] && [ "$status" = 0 ]; then
+  "$PY" - "$OUT" <<'PYEOF'
+import json, os, sys
+out = sys.argv[1]
+path = os.path.join(out, 'summary.json')
+summary = json.load(open(path))
+fit = os.path.join(out, 'pi_weights_fit.json')
+if os.path.exists(fit):
+    summary.update({k: v for k, v in json.load(open(fit)).items() if k.startswith('pi_fit')})
+json.dump(summary, open(path, 'w'), indent=2)
+PYEOF
   "$PY" -c 'import json,sys; from piezo_fp_control.simulate_main import _table; print(_table(json.load(open(sys.argv[1]))))' "$OUT/summary.json"
   if [ ${#LAUNCHER[@]} -gt 0 ]; then REPORT=(ros2 run piezo_fp_control stage_report); else REPORT=("$ROOT/.venv/bin/stage_report"); fi
   "${REPORT[@]}" --bag "$OUT/bag" --identification "$OUT/pi_weights_data.npz" \

@@ -1,0 +1,67 @@
+"""Speed of the in-process core: the whole experiment and each component per control step.
+
+Usage: .venv/bin/python scripts/benchmark_core.py [--repeat N]
+Prints a table; the issue's bar is 20x faster than real time (aim 100x).
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+
+from piezo_fp_control.compensator import Compensator
+from piezo_fp_control.control import FPController
+from piezo_fp_control.plant import Stage
+from piezo_fp_control.simulation import load_config, run_experiment, run_identification
+from piezo_fp_control.supervisor import Phase
+from piezo_fp_control.trajectory import ForceProfile, Move
+
+
+def per_call(fn, n):
+    t0 = time.perf_counter()
+    for i in range(n):
+        fn(i)
+    return (time.perf_counter() - t0) / n * 1e6
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split('\n\n')[0])
+    ap.add_argument('--repeat', type=int, default=5)
+    args = ap.parse_args()
+    cfg = load_config()
+    t0 = time.perf_counter()
+    result, _, _ = run_identification(cfg.stage, cfg.identify)
+    t_ident = time.perf_counter() - t0
+    factors, walls = [], []
+    for _ in range(args.repeat):
+        _, s = run_experiment(cfg, result.model)
+        factors.append(s['realtime_factor'])
+        walls.append(s['wall_time_s'])
+    sim = s['sim_time_s']
+    stage = Stage(cfg.stage)
+    comp = Compensator(result.model, cfg.compensator)
+    ctrl = FPController(cfg.controller)
+    ctrl.reset(stage.x)
+    move = Move(0.0, stage.x, stage.x + 50e-6, 20e-6, 1e-3)
+    prof = ForceProfile(0.0, 0.015, 0.015)
+    n = 20000
+    rows = [
+        ('stage.step (plant + sensors)', per_call(lambda i: stage.step(10.0 + 1e-3 * (i % 50)), n)),
+        ('compensator.step (inverse PI)', per_call(lambda i: comp.step(19.0 + 1e-3 * (i % 50)), n)),
+        ('controller.step (observer, SMC)', per_call(
+            lambda i: ctrl.step(i * 1e-3, stage.x, 0.0, Phase.APPROACH, move, prof), n)),
+    ]
+    print(f'{"what":40s} {"value":>12s}')
+    print(f'{"identification (10.5 s of stage time)":40s} {t_ident:10.3f} s')
+    print(f'{"experiment sim time":40s} {sim:10.3f} s')
+    print(f'{"experiment wall time (median)":40s} {statistics.median(walls):10.3f} s')
+    print(f'{"sim s per wall s (median of %d)" % args.repeat:40s} {statistics.median(factors):10.1f} x')
+    print(f'{"sim s per wall s (best)":40s} {max(factors):10.1f} x')
+    for name, us in rows:
+        print(f'{name:40s} {us:10.2f} us')
+    print(f'{"loop budget at 1 kHz for 100x":40s} {10.0:10.2f} us')
+
+
+if __name__ == '__main__':
+    main()
