@@ -55,7 +55,7 @@ def _raw_from_mcap(path: Path):
 
 
 def _raw_from_sqlite(path: Path):
-    con = sqlite3.connect(f'file:{path}?mode=ro', uri=True)
+    con = sqlite3.connect(str(path))           # read-write: SQLite rolls a hot journal back
     try:
         topics = con.execute('SELECT id, name, type FROM topics').fetchall()
         defs = {}

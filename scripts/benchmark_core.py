@@ -19,6 +19,7 @@ from piezo_fp_control.trajectory import ForceProfile, Move
 
 
 def per_call(fn, n):
+    """Mean wall time of ``fn(i)`` in microseconds."""
     t0 = time.perf_counter()
     for i in range(n):
         fn(i)
@@ -26,6 +27,7 @@ def per_call(fn, n):
 
 
 def main() -> None:
+    """Print the table."""
     ap = argparse.ArgumentParser(description=__doc__.split('\n\n')[0])
     ap.add_argument('--repeat', type=int, default=5)
     args = ap.parse_args()
@@ -47,8 +49,10 @@ def main() -> None:
     prof = ForceProfile(0.0, 0.015, 0.015)
     n = 20000
     rows = [
-        ('stage.step (plant + sensors)', per_call(lambda i: stage.step(10.0 + 1e-3 * (i % 50)), n)),
-        ('compensator.step (inverse PI)', per_call(lambda i: comp.step(19.0 + 1e-3 * (i % 50)), n)),
+        ('stage.step (plant + sensors)',
+         per_call(lambda i: stage.step(10.0 + 1e-3 * (i % 50)), n)),
+        ('compensator.step (inverse PI)',
+         per_call(lambda i: comp.step(19.0 + 1e-3 * (i % 50)), n)),
         ('controller.step (observer, SMC)', per_call(
             lambda i: ctrl.step(i * 1e-3, stage.x, 0.0, Phase.APPROACH, move, prof), n)),
     ]
@@ -56,7 +60,8 @@ def main() -> None:
     print(f'{"identification (10.5 s of stage time)":40s} {t_ident:10.3f} s')
     print(f'{"experiment sim time":40s} {sim:10.3f} s')
     print(f'{"experiment wall time (median)":40s} {statistics.median(walls):10.3f} s')
-    print(f'{"sim s per wall s (median of %d)" % args.repeat:40s} {statistics.median(factors):10.1f} x')
+    label = f'sim s per wall s (median of {args.repeat})'
+    print(f'{label:40s} {statistics.median(factors):10.1f} x')
     print(f'{"sim s per wall s (best)":40s} {max(factors):10.1f} x')
     for name, us in rows:
         print(f'{name:40s} {us:10.2f} us')

@@ -81,6 +81,11 @@ def _qos_output(depth: int):
                       depth=depth, durability=DurabilityPolicy.VOLATILE)
 
 
+# Every role spins with ``spin_once(timeout_sec=0.1)`` in a loop, as ``run_nodes`` does: with
+# the rclpy wheels in .venv, ``EventsExecutor.spin()`` delivers no message at all and ignores
+# SIGINT (``spin_once`` and ``spin_until_future_complete`` work).
+
+
 def _executor():
     try:
         from rclpy.experimental import EventsExecutor
@@ -105,7 +110,6 @@ def role_stage(opts) -> int:
     import rclpy
     from rclpy.clock import Clock, ClockType
     from rclpy.executors import ExternalShutdownException
-    from rclpy.task import Future
 
     rclpy.init()
     node = rclpy.create_node('bare_stage')
@@ -119,7 +123,7 @@ def role_stage(opts) -> int:
     late: list[bool] = []             # the previous sample unanswered at that tick
     answers: list[tuple[float, float]] = []   # (sent wall time, latency)
     msg_pos, msg_force = PointStamped(), WrenchStamped()
-    done = Future()
+    done = [False]
     end_at = [math.inf]
 
     def on_voltage(msg) -> None:
@@ -134,8 +138,7 @@ def role_stage(opts) -> int:
     def on_tick() -> None:
         now = time.monotonic()
         if now >= end_at[0]:
-            if not done.done():
-                done.set_result(True)
+            done[0] = True
             return
         ticks.append(now)
         late.append(st['k'] > 0 and not st['answered'])
@@ -167,8 +170,9 @@ def role_stage(opts) -> int:
             ex.spin_once(timeout_sec=0.05)
         node.create_timer(1.0 / opts.rate, on_tick,
                           clock=Clock(clock_type=ClockType.STEADY_TIME))
-        ex.spin_until_future_complete(done, timeout_sec=opts.discovery_timeout + opts.warmup
-                                      + opts.duration + 10.0)
+        deadline = time.monotonic() + opts.discovery_timeout + opts.warmup + opts.duration
+        while not done[0] and time.monotonic() < deadline:
+            ex.spin_once(timeout_sec=0.1)
         if not answers:
             print('bare stage: no voltage ever answered', file=sys.stderr)
             return 4
@@ -238,7 +242,8 @@ def role_relay(opts) -> int:
 
         node.create_subscription(WrenchStamped, 'control_effort', on_effort, _qos_input())
     try:
-        ex.spin()
+        while rclpy.ok():                     # not spin(): see the note at _executor()
+            ex.spin_once(timeout_sec=0.1)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:
@@ -710,6 +715,8 @@ def driver(opts) -> int:
     finally:
         signal.signal(signal.SIGINT, signal.SIG_DFL)
     if interrupted:
+        if not opts.workdir and not opts.keep_logs:
+            shutil.rmtree(workdir, ignore_errors=True)
         return 130
     table, targets = report(rows, rates)
     print()

@@ -24,6 +24,9 @@ def ros_env(domain: int | None = None) -> dict:
     env['ROS_DOMAIN_ID'] = str(domain)
     env['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
     env['PYTHONUNBUFFERED'] = '1'
+    # Killed processes leave shared-memory ports behind that can swallow a later
+    # participant's samples; the tests use loopback UDP only.
+    env['FASTDDS_BUILTIN_TRANSPORTS'] = 'UDPv4'
     return env
 
 

@@ -89,6 +89,7 @@ def test_clean_stop_closes_a_complete_bag(loop, tmp_path, storage, sig):
 
 @pytest.mark.parametrize('storage', ['mcap', 'sqlite3'])
 def test_sigkill_loses_at_most_a_second_and_the_bag_is_restored(loop, tmp_path, storage):
+    from diagnostic_msgs.msg import DiagnosticArray
     from geometry_msgs.msg import PointStamped
     import rclpy
     from rclpy.context import Context
@@ -118,8 +119,18 @@ def test_sigkill_loses_at_most_a_second_and_the_bag_is_restored(loop, tmp_path, 
         rec = subprocess.Popen([exe('stage_recorder'), '--ros-args', *params(str(cfg))],
                                env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         procs_list.append(rec)
-        end = time.monotonic() + 3.0
-        while time.monotonic() < end:
+        diags = []
+        node.create_subscription(DiagnosticArray, '/diagnostics', diags.append, 10)
+
+        def recorded_positions():
+            for arr in reversed(diags):
+                for st in arr.status:
+                    if st.name == 'stage_recorder':
+                        return int(dict((kv.key, kv.value) for kv in st.values).get(
+                            'recorded position', 0))
+            return 0
+        end = time.monotonic() + 30.0       # until it records the stage, plus a few flushes
+        while time.monotonic() < end and recorded_positions() < 1500:
             ex.spin_once(timeout_sec=0.01)
         rec.kill()
         t_kill = time.monotonic()

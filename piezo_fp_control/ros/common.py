@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import signal
 import sys
+import time
 from typing import Any, Callable, Iterable
 
 from rcl_interfaces.msg import (
@@ -193,12 +195,14 @@ def _params_files(argv: list[str]) -> list[str]:
 
 
 def run_nodes(prog: str, factories: list[Callable[[], Node]], args: list[str] | None = None,
-              executor: str = 'events') -> int:
+              executor: str = 'events', graceful: bool = False) -> int:
     """The main() of every executable: init, build, spin, clean up; returns the exit code.
 
     A missing or malformed params file, or a bad value, ends the process at start with a
     one-line error on stderr and exit status 2. A node ends the run by setting ``done`` (and
-    optionally ``exit_code``).
+    optionally ``exit_code``). With ``graceful``, SIGINT/SIGTERM do not tear the context down
+    at once: the executor first takes what is still queued (for a recorder: nothing of the
+    tail is lost), then the nodes shut down.
     """
     argv = list(sys.argv if args is None else args)
     try:
@@ -206,8 +210,15 @@ def run_nodes(prog: str, factories: list[Callable[[], Node]], args: list[str] | 
     except ConfigError as exc:
         print(f'{prog}: error: {exc}', file=sys.stderr)
         return 2
+    stop = []
     try:
-        rclpy.init(args=argv)
+        if graceful:
+            from rclpy.signals import SignalHandlerOptions
+            rclpy.init(args=argv, signal_handler_options=SignalHandlerOptions.NO)
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                signal.signal(sig, lambda *_: stop.append(True))
+        else:
+            rclpy.init(args=argv)
     except Exception as exc:                  # rcl refuses the arguments
         print(f'{prog}: error: {str(exc).splitlines()[0]}', file=sys.stderr)
         return 2
@@ -219,8 +230,12 @@ def run_nodes(prog: str, factories: list[Callable[[], Node]], args: list[str] | 
         ex = make_executor(executor)
         for node in nodes:
             ex.add_node(node)
-        while rclpy.ok() and not any(getattr(n, 'done', False) for n in nodes):
+        while rclpy.ok() and not stop and not any(getattr(n, 'done', False) for n in nodes):
             ex.spin_once(timeout_sec=0.1)
+        if stop:
+            deadline = time.monotonic() + 1.0          # drain what is queued
+            while rclpy.ok() and time.monotonic() < deadline:
+                ex.spin_once(timeout_sec=0.05)
         code = max([getattr(n, 'exit_code', 0) for n in nodes] or [0])
     except NodeExit as exc:
         print(f'{prog}: error: {exc}' if str(exc) else f'{prog}: error', file=sys.stderr)

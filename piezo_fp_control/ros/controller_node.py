@@ -64,6 +64,7 @@ class FpController(Node):
         self.pub_mode = self.create_publisher(Header, 'mode', LATCHED_QOS)
         self.pub_diag = self.create_publisher(DiagnosticArray, '/diagnostics', DIAG_QOS)
         qin = input_qos(self)
+        self.realtime = self.get_parameter('clock_mode').value == 'realtime'
         self.create_subscription(PointStamped, 'position', self.on_position, qin)
         self.create_subscription(WrenchStamped, 'force', self.on_force, qin)
         self.create_subscription(JointTrajectory, 'reference/position', self.on_pos_ref,
@@ -188,11 +189,12 @@ class FpController(Node):
         self.pub_mode.publish(header)
 
     def check_stale(self) -> None:
-        """Realtime safety: stale inputs -> hold the last command, say so."""
+        """Realtime safety: stale inputs -> hold the last command, say so (in lockstep the
+        loop waits for the stage, so a pause is not staleness).
+        """
         if not self._started or self._stale:
             return
-        if time.monotonic() - self._last_wall > self.input_timeout_s and \
-                self.get_parameter('use_sim_time').value is False:
+        if self.realtime and time.monotonic() - self._last_wall > self.input_timeout_s:
             self._stale = True
             self.counts['stale_holds'] += 1
             self.get_logger().warning('position/force inputs are stale: holding the last '

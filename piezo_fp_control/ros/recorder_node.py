@@ -59,6 +59,10 @@ TOPICS = [
     ('/clock', Clock, 'rosgraph_msgs/msg/Clock', 'sample'),
 ]
 
+#: Topics the stage publishes at every sample: a missing stamp there is a lost message (the
+#: controller's and compensator's may legitimately skip samples in real time).
+STAGE_TOPICS = {'position', 'force', 'ground_truth/joint_states', '/clock'}
+
 LATCHED_IN = QoSProfile(depth=100, durability=DurabilityPolicy.TRANSIENT_LOCAL,
                         reliability=ReliabilityPolicy.RELIABLE)
 OTHER_IN = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)
@@ -113,11 +117,19 @@ class StageRecorder(Node):
             self.counts[topic] = 0
             self.gaps[topic] = 0
         self.sample_topics = {t for t, _, _, k in TOPICS if k == 'sample'}
+        self.latest_ns = 0
         self._closed = False
         self._last_flush = time.monotonic()
         self._params_saved = False
         self._param_futures = {}
+        self._params: dict[str, dict] = {}
+        self._t_start = time.monotonic()
+        self.params_timeout_s = declare_extra(self, 'parameters_timeout_s', 10.0,
+                                              'save the parameters collected by then [s]',
+                                              0.1, 3600.0)
         self.create_timer(self.flush_s, self.flush)
+        self.pub_diag = self.create_publisher(DiagnosticArray, '/diagnostics', OTHER_IN)
+        self.create_timer(1.0, self.publish_diagnostics)
         self.create_timer(0.5, self.collect_parameters)
         self.get_logger().info(f'recording {len(TOPICS)} topics into {self.path} ({storage})')
 
@@ -132,10 +144,13 @@ class StageRecorder(Node):
             stamp = time.time_ns()
         if topic in self.sample_topics:
             last = self.last_stamp.get(topic)
-            if last is not None and stamp > last + self.dt_ns * 3 // 2:
-                self.gaps[topic] += (stamp - last) // self.dt_ns - 1
+            if topic in STAGE_TOPICS and last is not None and stamp > last + self.dt_ns * 3 // 2:
+                self.gaps[topic] += round((stamp - last) / self.dt_ns) - 1
             if last is None or stamp > last:
                 self.last_stamp[topic] = stamp
+                self.latest_ns = max(self.latest_ns, stamp)
+        elif topic == '/diagnostics':
+            stamp = self.latest_ns             # one time base: the latest sample time
         self.writer.write(self.connections[topic], stamp, data)
         self.counts[topic] += 1
 
@@ -147,40 +162,64 @@ class StageRecorder(Node):
         if self.storage_name == 'mcap':
             if storage.chunk.bio.tell():
                 storage.close_chunk()
-            storage.bio.flush()
-            os.fsync(storage.bio.fileno())
+            storage.bio.flush()            # the page cache outlives a killed process
         else:
             storage.conn.commit()
         self._last_flush = time.monotonic()
 
+    def publish_diagnostics(self) -> None:
+        """Messages recorded and samples missing per topic (in real time: what was dropped)."""
+        from diagnostic_msgs.msg import DiagnosticStatus, KeyValue
+        lost = sum(self.gaps.values())
+        st = DiagnosticStatus(name='stage_recorder', hardware_id='nanocube_sim',
+                              level=DiagnosticStatus.WARN if lost else DiagnosticStatus.OK,
+                              message=f'{sum(self.counts.values())} messages, {lost} missing')
+        st.values = [KeyValue(key=f'recorded {t}', value=str(n)) for t, n in self.counts.items()]
+        st.values += [KeyValue(key=f'missing {t}', value=str(n)) for t, n in self.gaps.items()
+                      if n]
+        self.pub_diag.publish(DiagnosticArray(status=[st]))
+        if lost:
+            self.get_logger().warning(f'{lost} samples missing so far', throttle_duration_sec=10.0)
+
     # -- parameters ---------------------------------------------------------------------------
     def collect_parameters(self) -> None:
-        """Ask each node for its parameters once it is up; save them as params.yaml."""
+        """Ask each node for its parameters once it is up; save them as params.yaml (with
+        what was collected after ``parameters_timeout_s``, or at the latest on shutdown).
+        """
         if self._params_saved:
             return
         for name in self.nodes:
-            if name in self._param_futures:
+            if name in self._param_futures or name in self._params:
+                continue
+            if not self._node_present(name):
                 continue
             lister = self.create_client(ListParameters, f'/{name}/list_parameters')
-            if not lister.service_is_ready():
-                self.destroy_client(lister)
-                continue
             self._param_futures[name] = ('list', lister, lister.call_async(
                 ListParameters.Request()), None)
-        done = {}
         for name, (stage, client, future, names) in list(self._param_futures.items()):
-            if stage == 'list' and future.done():
-                names = sorted(future.result().result.names)
+            if not future.done():
+                continue
+            result = future.result()
+            self.destroy_client(client)
+            del self._param_futures[name]
+            if result is None:
+                continue
+            if stage == 'list':
+                names = sorted(result.result.names)
                 getter = self.create_client(GetParameters, f'/{name}/get_parameters')
                 self._param_futures[name] = ('get', getter, getter.call_async(
                     GetParameters.Request(names=names)), names)
-            elif stage == 'get' and future.done():
-                values = [from_parameter_value(v) for v in future.result().values]
-                done[name] = dict(zip(names, values))
-        self._params = getattr(self, '_params', {})
-        self._params.update(done)
-        if len(self._params) == len(self.nodes):
+            else:
+                self._params[name] = dict(zip(names, [from_parameter_value(v)
+                                                      for v in result.values]))
+        late = time.monotonic() - self._t_start > self.params_timeout_s
+        if len(self._params) == len(self.nodes) or (late and self._params):
             self.save_parameters()
+
+    def _node_present(self, name: str) -> bool:
+        ns = self.get_namespace()
+        return any(n == name and (s == ns or s.rstrip('/') == ns.rstrip('/'))
+                   for n, s in self.get_node_names_and_namespaces())
 
     def save_parameters(self) -> None:
         """params.yaml: one section per node, as ``--params-file`` wants it."""
@@ -194,6 +233,9 @@ class StageRecorder(Node):
                     cur = cur.setdefault(part, {})
                 cur[parts[-1]] = value
             doc[node] = {'ros__parameters': nested}
+        missing = sorted(set(self.nodes) - set(self._params))
+        if missing:
+            self.get_logger().warning(f'parameters not saved for: {", ".join(missing)}')
         with open(os.path.join(self.path, 'params.yaml'), 'w', encoding='utf-8') as handle:
             handle.write('# Parameters of every node at the start of the run (SI units).\n')
             yaml.safe_dump(doc, handle, sort_keys=True)
@@ -205,6 +247,8 @@ class StageRecorder(Node):
         """Close the bag complete (called by the runner on SIGINT/SIGTERM or at the end)."""
         if self._closed:
             return
+        if not self._params_saved and self._params:
+            self.save_parameters()
         self._closed = True
         self.writer.close()
         report = {'counts': self.counts, 'gaps': self.gaps, 'storage': self.storage_name,
@@ -216,5 +260,5 @@ class StageRecorder(Node):
 
 
 def main(args=None) -> int:
-    """Entry point of ``stage_recorder``."""
-    return run_nodes('stage_recorder', [StageRecorder], args)
+    """Entry point of ``stage_recorder`` (stops gracefully: drains the queues first)."""
+    return run_nodes('stage_recorder', [StageRecorder], args, graceful=True)
