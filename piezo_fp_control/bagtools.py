@@ -14,13 +14,9 @@ import sys
 
 import numpy as np
 
-from .metrics import compute_summary, phase_series, SERIES_FIELDS
+from .metrics import assemble_series, compute_summary, STATE_NAMES
 
 __all__ = ['restore_bag', 'read_series', 'bag_counts', 'restore_main', 'STATE_NAMES']
-
-STATE_NAMES = ['x_ref', 'v_ref', 'f_ref', 's_p', 's_f', 'x_hat', 'v_hat', 'x_meas', 'mode',
-               'switched']
-
 
 def _typestore():
     from rosbags.typesys import get_typestore, Stores
@@ -160,20 +156,7 @@ def read_series(bag: str | os.PathLike) -> tuple[dict[str, np.ndarray], list]:
                 value = list(msg.position)
             data[key][stamp] = value
     done = [t for t, n in events if n == 'DONE']
-    t_done = int(round(done[0] * 1e9)) if done else max(data['state'] or [0])
-    idx = {n: i for i, n in enumerate(STATE_NAMES)}
-    keys = sorted(k for k in data['state'] if k <= t_done and all(k in d for d in data.values()))
-    rows = []
-    for k in keys:
-        x, v, f, h = data['truth'][k]
-        s = data['state'][k]
-        rows.append((k * 1e-9, 0.0, s[idx['mode']], x, v, f, data['pos'][k], data['force'][k],
-                     s[idx['x_ref']], s[idx['v_ref']], s[idx['f_ref']], s[idx['x_hat']],
-                     s[idx['v_hat']], data['effort'][k], data['volt'][k], h, s[idx['s_p']],
-                     s[idx['s_f']]))
-    table = np.array(rows, dtype=float).reshape(-1, len(SERIES_FIELDS))
-    series = {name: table[:, i].copy() for i, name in enumerate(SERIES_FIELDS)}
-    series['phase'] = phase_series(series['t_s'], events)
+    series, _ = assemble_series(data, events, int(round(done[0] * 1e9)) if done else None)
     return series, events
 
 

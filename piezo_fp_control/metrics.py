@@ -26,7 +26,7 @@ import numpy as np
 
 from .supervisor import Mode, Phase
 
-__all__ = ['SERIES_FIELDS', 'compute_summary', 'phase_series']
+__all__ = ['SERIES_FIELDS', 'STATE_NAMES', 'compute_summary', 'phase_series', 'assemble_series']
 
 #: Channels of a run's time series, in ``series.npz`` and in the recorder.
 SERIES_FIELDS = (
@@ -34,6 +34,36 @@ SERIES_FIELDS = (
     'x_ref_m', 'v_ref_m_per_s', 'f_ref_n', 'x_hat_m', 'v_hat_m_per_s', 'effort_n',
     'voltage_v', 'hysteresis_m', 's_p', 's_f',
 )
+
+
+#: Values of the controller's per-sample state message, in order.
+STATE_NAMES = ('x_ref', 'v_ref', 'f_ref', 's_p', 's_f', 'x_hat', 'v_hat', 'x_meas', 'mode',
+               'switched')
+
+
+def assemble_series(data: dict, events: list, t_done_ns: int | None) -> tuple[dict, int]:
+    """The columns of :data:`SERIES_FIELDS` from samples keyed by stamp (ns).
+
+    ``data`` maps 'truth' (x, v, F, H), 'pos', 'force', 'effort', 'volt' (floats) and
+    'state' (the :data:`STATE_NAMES` values) to ``{stamp_ns: value}``. Samples after
+    ``t_done_ns`` or missing from a stream are left out; returns (series, samples left out).
+    """
+    idx = {n: i for i, n in enumerate(STATE_NAMES)}
+    end = max(data['state'] or [0]) if t_done_ns is None else t_done_ns
+    candidates = [k for k in data['state'] if k <= end]
+    keys = sorted(k for k in candidates if all(k in d for d in data.values()))
+    rows = []
+    for k in keys:
+        x, v, f, h = data['truth'][k]
+        s = data['state'][k]
+        rows.append((k * 1e-9, 0.0, s[idx['mode']], x, v, f, data['pos'][k], data['force'][k],
+                     s[idx['x_ref']], s[idx['v_ref']], s[idx['f_ref']], s[idx['x_hat']],
+                     s[idx['v_hat']], data['effort'][k], data['volt'][k], h, s[idx['s_p']],
+                     s[idx['s_f']]))
+    table = np.array(rows, dtype=float).reshape(-1, len(SERIES_FIELDS))
+    series = {name: table[:, i].copy() for i, name in enumerate(SERIES_FIELDS)}
+    series['phase'] = phase_series(series['t_s'], events)
+    return series, len(candidates) - len(keys)
 
 
 def phase_series(t: np.ndarray, events: list) -> np.ndarray:

@@ -24,13 +24,13 @@ from __future__ import annotations
 from builtin_interfaces.msg import Time
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
+from ..metrics import STATE_NAMES as _STATE_NAMES
 from ..trajectory import ForceProfile, HoldPosition, Move, RetractPlan
 
 __all__ = ['to_stamp', 'from_stamp', 'sample_time', 'stamp_ns', 'segment_to_msg',
            'msg_to_segment', 'STATE_NAMES']
 
-STATE_NAMES = ['x_ref', 'v_ref', 'f_ref', 's_p', 's_f', 'x_hat', 'v_hat', 'x_meas', 'mode',
-               'switched']
+STATE_NAMES = list(_STATE_NAMES)
 
 _KINDS = {
     'move': (Move, ['t0_s', 'start_m', 'end_m', 'speed_m_per_s', 'accel_m_per_s2',

@@ -18,14 +18,13 @@ from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Header
 
-from ..metrics import compute_summary, phase_series, SERIES_FIELDS
+from ..metrics import assemble_series, compute_summary
 from ..supervisor import Phase
 from .common import declare_extra, run_nodes, SAMPLE_QOS
-from .messages import stamp_ns, STATE_NAMES
+from .messages import stamp_ns
 
 __all__ = ['RunMonitor', 'main']
 
-_I = {name: i for i, name in enumerate(STATE_NAMES)}
 
 
 class RunMonitor(Node):
@@ -101,20 +100,7 @@ class RunMonitor(Node):
 
     def series(self) -> dict:
         """The run as the columns of ``simulate``'s series, up to the DONE sample."""
-        keys = sorted(k for k in self.data['state'] if k <= self.t_done
-                      and all(k in d for d in self.data.values()))
-        self.incomplete = sum(1 for k in self.data['state'] if k <= self.t_done) - len(keys)
-        rows = []
-        for k in keys:
-            x, v, f, h = self.data['truth'][k]
-            s = self.data['state'][k]
-            rows.append((k * 1e-9, 0.0, s[_I['mode']], x, v, f, self.data['pos'][k],
-                         self.data['force'][k], s[_I['x_ref']], s[_I['v_ref']], s[_I['f_ref']],
-                         s[_I['x_hat']], s[_I['v_hat']], self.data['effort'][k],
-                         self.data['volt'][k], h, s[_I['s_p']], s[_I['s_f']]))
-        table = np.array(rows, dtype=float)
-        series = {name: table[:, i].copy() for i, name in enumerate(SERIES_FIELDS)}
-        series['phase'] = phase_series(series['t_s'], self.events)
+        series, self.incomplete = assemble_series(self.data, self.events, self.t_done)
         return series
 
     def write(self) -> None:
