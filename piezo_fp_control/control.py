@@ -112,6 +112,9 @@ class ControllerParams:
                               f'{g1:.3g}, {g2:.3g}): increase epsilon or the control rate')
         if self.spline_duration_s < 2 * dt:
             raise ConfigError('spline_duration_s', f'must be >= 2 control periods ({2 * dt:g} s)')
+        if self.f_f2p_n < self.f_p2f_n:
+            raise ConfigError('f_f2p_n', f'must be >= f_p2f_n ({self.f_p2f_n:g} N): the '
+                              'bounded criterion puts F_F2P above the contact overshoot')
         if self.f_f2p_n > 10 * self.f_p2f_n:
             raise ConfigError('f_f2p_n', f'implausibly far above f_p2f_n ({self.f_p2f_n:g} N)')
         if self.force_limit_n <= max(self.f_p2f_n, self.f_f2p_n):

@@ -136,7 +136,7 @@ def test_gain_change_takes_effect_and_bad_one_is_refused():
 @pytest.mark.parametrize('field, value', [
     ('lambda_1_per_s', -1.0), ('lambda_2_per_s2', 0.0), ('eta_1_n_s_per_m', -5.0),
     ('boundary_layer_1_m_per_s', 0.0), ('impedance_mass_kg', 0.0), ('f_p2f_n', float('nan')),
-    ('debounce_samples', 0), ('spline_duration_s', 0.0005),
+    ('debounce_samples', 0), ('spline_duration_s', 0.0005), ('f_f2p_n', 0.01),
     ('observer_epsilon_s', 0.0004), ('nominal_mass_kg', float('inf')),
 ])
 def test_validate_names_the_bad_field(field, value):

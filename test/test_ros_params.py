@@ -43,6 +43,7 @@ def test_valid_change_is_applied(controller):
     ('eta_2_n', '-1.0', 'out of range'),                 # negative gain (descriptor range)
     ('lambda_1_per_s', 'fast', 'type'),                   # wrong type
     ('f_f2p_n', '0.5', 'f_f2p_n'),                        # inconsistent thresholds
+    ('f_f2p_n', '0.010', 'f_f2p_n'),                      # below F_P2F
     ('force_limit_n', '0.016', 'force_limit_n'),          # below a switching threshold
     ('observer_epsilon_s', '0.0004', 'observer'),         # unstable observer at 1 kHz
     ('control_rate_hz', '500.0', 'read-only'),            # cannot change while running
