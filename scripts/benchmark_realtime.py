@@ -51,6 +51,8 @@ CONFIGS = {
     'bare': 'bare ring',
     'separate': 'nodes, separate processes',
     'one': 'nodes, one process',
+    'one_rt': 'nodes, one process, SCHED_FIFO',
+    'one_nogc': 'nodes, one process, no GC',
 }
 TARGET_LATENCY_RATIO = 1.3        # separate processes vs the bare ring, p50 and p99
 TARGET_LATE_PCT_ONE_1KHZ = 0.1    # one process, at 1 kHz
@@ -126,14 +128,19 @@ def role_stage(opts) -> int:
     done = [False]
     end_at = [math.inf]
 
+    sent_at: dict[int, float] = {}    # publish time of the last few samples
+
     def on_voltage(msg) -> None:
         now = time.monotonic()
-        if st['answered'] or _stamp_ns(msg.header.stamp) != st['current_ns']:
+        ns = _stamp_ns(msg.header.stamp)
+        sent = sent_at.pop(ns, None)
+        if sent is not None:          # late answers count in the latency (as nanocube_sim)
+            answers.append((sent, now - sent))
+            if len(answers) == 1:
+                end_at[0] = sent + opts.warmup + opts.duration
+        if st['answered'] or ns != st['current_ns']:
             return
         st['answered'] = True
-        answers.append((st['sent'], now - st['sent']))
-        if len(answers) == 1:
-            end_at[0] = st['sent'] + opts.warmup + opts.duration
 
     def on_tick() -> None:
         now = time.monotonic()
@@ -154,6 +161,9 @@ def role_stage(opts) -> int:
         st['sent'] = time.monotonic()
         st['current_ns'] = ns
         st['answered'] = False
+        sent_at[ns] = st['sent']
+        if len(sent_at) > 8:
+            del sent_at[min(sent_at)]
 
     node.create_subscription(Vector3Stamped, 'voltage', on_voltage, _qos_input())
     code = 0
@@ -513,8 +523,10 @@ def run_nodes(opts, kind: str, rate: float, procs: Processes, monitor: DiagMonit
         procs.start('nanocube_sim', [os.path.join(VENV_BIN, 'nanocube_sim'), '--ros-args']
                     + files(common, cfg['nanocube_sim'], over))
     else:
+        rt = {'one_rt': ['--rt-priority', '50'], 'one_nogc': ['--no-gc']}.get(kind, [])
         procs.start('fp_stack', [os.path.join(VENV_BIN, 'fp_stack'), '--nodes',
-                                 'nanocube_sim,fp_controller,pi_compensator', '--ros-args']
+                                 'nanocube_sim,fp_controller,pi_compensator', *rt,
+                                 '--ros-args']
                     + files(common, cfg['nanocube_sim'], cfg['fp_controller'],
                             cfg['pi_compensator'], weights, over))
     # The loop runs once a diagnostics message carries a latency (a voltage answered).
@@ -619,19 +631,41 @@ def report(rows: list[dict], rates: list[float]) -> tuple[str, list[dict]]:
         targets.append({'target': f'separate processes within {TARGET_LATENCY_RATIO:g}x the '
                                   f'bare ring latency (p50 and p99) at {rate:g} Hz',
                         'met': met, 'detail': detail})
-    r = by.get(('one', 1000.0))
-    if r is None or 'error' in r:
-        met, detail = None, 'not measured (needs --rates with 1000)'
-    else:
-        met = r['late_pct'] < TARGET_LATE_PCT_ONE_1KHZ
-        detail = f'{r["late_pct"]:.3f} % late ({r["late_commands"]} of {r["samples"]})'
-    targets.append({'target': f'one process < {TARGET_LATE_PCT_ONE_1KHZ:g} % late at 1 kHz',
-                    'met': met, 'detail': detail})
+    for cfg in ('one', 'one_rt', 'one_nogc'):
+        r = by.get((cfg, 1000.0))
+        if r is None or 'error' in r:
+            met, detail = None, 'not measured (needs --rates with 1000)'
+        else:
+            met = r['late_pct'] < TARGET_LATE_PCT_ONE_1KHZ
+            detail = f'{r["late_pct"]:.3f} % late ({r["late_commands"]} of {r["samples"]})'
+        targets.append({'target': f'{CONFIGS[cfg]} < {TARGET_LATE_PCT_ONE_1KHZ:g} % late at '
+                                  '1 kHz', 'met': met, 'detail': detail})
     lines += ['', 'targets:']
     for t in targets:
         flag = {True: 'MET    ', False: 'NOT MET', None: 'n/a    '}[t['met']]
         lines.append(f'  [{flag}] {t["target"]}: {t["detail"]}')
     return '\n'.join(lines), targets
+
+
+def platform_floor(duration_s: float, rate_hz: float = 1000.0,
+                   threshold_s: float = 0.75e-3) -> dict:
+    """How often the scheduler alone makes a 1 kHz deadline: a loop that does nothing but
+    sleep to each deadline, counting wake-ups later than ``threshold_s``."""
+    period = 1.0 / rate_hz
+    t0 = time.monotonic()
+    deadline = t0 + period
+    ticks = late = 0
+    worst = 0.0
+    while time.monotonic() - t0 < duration_s:
+        wait = deadline - time.monotonic()
+        if wait > 0:
+            time.sleep(wait)
+        delay = time.monotonic() - deadline
+        worst = max(worst, delay)
+        late += delay > threshold_s
+        ticks += 1
+        deadline = max(deadline + period, time.monotonic())
+    return {'ticks': ticks, 'late_pct': 100.0 * late / max(ticks, 1), 'worst_ms': worst * 1e3}
 
 
 def driver(opts) -> int:
@@ -721,6 +755,10 @@ def driver(opts) -> int:
     table, targets = report(rows, rates)
     print()
     print(table)
+    floor = platform_floor(min(opts.duration, 10.0))
+    print(f'\nplatform floor: an idle Python loop sleeping to 1 ms deadlines woke more than '
+          f'0.75 ms late in {floor["late_pct"]:.3f} % of {floor["ticks"]} periods (worst '
+          f'{floor["worst_ms"]:.2f} ms): no 1 kHz loop of this machine can be less late.')
     print('\nlatency: sensor sample published -> voltage with its stamp received (stage wall '
           "clock); percentiles over the stage's last <= 20000 answered samples, as "
           'nanocube_sim reports them; samples and late over the window after the warm-up.')
@@ -754,7 +792,7 @@ def main(argv: list[str] | None = None) -> int:
                     help='measured seconds per configuration and rate (default: 10)')
     ap.add_argument('--warmup', type=float, default=2.0,
                     help='seconds discarded after the loop first answers (default: 2)')
-    ap.add_argument('--configs', default='bare,separate,one',
+    ap.add_argument('--configs', default='bare,separate,one,one_nogc,one_rt',
                     help='which configurations, comma-separated, from: bare, separate, one')
     ap.add_argument('--json', metavar='FILE', help='also write the numbers to FILE')
     ap.add_argument('--domain-base', type=int, default=200,

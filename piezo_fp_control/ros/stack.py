@@ -10,6 +10,7 @@ saves the cross-process hops of the loop (for users who need a fast real-time lo
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 
 from .common import run_nodes
@@ -40,7 +41,26 @@ def main(args=None) -> int:
                     help='comma-separated node names, from: ' + ', '.join(NODE_CLASSES))
     ap.add_argument('--executor', choices=('events', 'single'), default='events',
                     help='rclpy executor (default: the EventsExecutor)')
+    ap.add_argument('--rt-priority', type=int, default=0, metavar='P',
+                    help='run under SCHED_FIFO with priority P (1-99; needs the right to, '
+                         'e.g. root or CAP_SYS_NICE; 0: the normal scheduler)')
+    ap.add_argument('--no-gc', action='store_true',
+                    help='no cyclic garbage collection while running (its pauses of about '
+                         '1 ms make a 1 kHz loop late; the nodes make no reference cycles '
+                         'per sample, so memory stays flat)')
     opts = ap.parse_args(argv[1:ros_at])
+    if opts.no_gc:
+        import gc
+        gc.collect()
+        gc.freeze()
+        gc.disable()
+    if opts.rt_priority:
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(opts.rt_priority))
+        except (PermissionError, OSError, ValueError) as exc:
+            print(f'fp_stack: error: cannot use SCHED_FIFO {opts.rt_priority}: {exc}',
+                  file=sys.stderr)
+            return 2
     classes = _classes()
     names = [n.strip() for n in opts.nodes.split(',') if n.strip()]
     unknown = [n for n in names if n not in classes]

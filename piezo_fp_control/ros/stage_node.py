@@ -25,6 +25,7 @@ import time
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import PointStamped, Vector3Stamped, WrenchStamped
+import numpy as np
 from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
 from rosgraph_msgs.msg import Clock as ClockMsg
@@ -97,7 +98,9 @@ class NanocubeSim(Node):
         self._msg_clock = ClockMsg()
         self.counts = {'samples': 0, 'late_commands': 0, 'dropped_non_finite': 0,
                        'command_timeouts': 0, 'stale_commands': 0}
-        self.latencies: list[float] = []
+        self._lat = np.zeros(20000)          # ring buffer of command latencies [s]
+        self._lat_n = 0
+        self._sent_at: dict[int, float] = {}  # publish wall time of the last few samples
         self._sent_wall = 0.0
         self._running = False
         self._last_command_wall = time.monotonic()
@@ -140,6 +143,10 @@ class NanocubeSim(Node):
         self._sent_wall = time.monotonic()
         self._current_ns = stamp_ns(stamp)
         self._answered = False
+        sent = self._sent_at
+        sent[self._current_ns] = self._sent_wall
+        if len(sent) > 8:
+            del sent[min(sent)]
 
     def _advance(self, voltage: float) -> None:
         if self.max_samples and self.counts['samples'] >= self.max_samples:
@@ -168,6 +175,8 @@ class NanocubeSim(Node):
     # -- realtime -------------------------------------------------------------------------------
     def on_realtime_tick(self) -> None:
         """Zero-order hold: step with the last voltage, publish the new sample."""
+        if not self.context.ok():
+            return
         if not self._answered and self.counts['samples'] > 0:
             self.counts['late_commands'] += 1
         voltage = self._voltage
@@ -191,14 +200,16 @@ class NanocubeSim(Node):
                                     throttle_duration_sec=2.0)
             return
         ns = stamp_ns(msg.header.stamp)
+        now = time.monotonic()
+        sent = self._sent_at.pop(ns, None)
+        if sent is not None:                     # late answers count in the latency too
+            self._lat[self._lat_n % self._lat.size] = now - sent
+            self._lat_n += 1
         if self._answered or ns != self._current_ns:
             self.counts['stale_commands'] += 1
             return
         self._answered = True
-        self._last_command_wall = now = time.monotonic()
-        self.latencies.append(now - self._sent_wall)
-        if len(self.latencies) > 100000:
-            del self.latencies[:50000]
+        self._last_command_wall = now
         if self.lockstep:
             self._running = True
             self._advance(v)
@@ -228,10 +239,12 @@ class NanocubeSim(Node):
         values = dict(self.counts)
         values['sim_time_s'] = f'{self.stage.t:.3f}'
         values['force_offset_n'] = f'{self.stage.force_offset_n:.6f}'
-        if self.latencies:
-            lat = sorted(self.latencies[-20000:])
-            values['latency_p50_s'] = f'{lat[len(lat) // 2]:.6f}'
-            values['latency_p99_s'] = f'{lat[int(0.99 * (len(lat) - 1))]:.6f}'
+        n = min(self._lat_n, self._lat.size)
+        if n:
+            i50, i99 = n // 2, int(0.99 * (n - 1))
+            part = np.partition(self._lat[:n], (i50, i99))   # O(n), off the hot path
+            values['latency_p50_s'] = f'{part[i50]:.6f}'
+            values['latency_p99_s'] = f'{part[i99]:.6f}'
         status.values = [KeyValue(key=k, value=str(v)) for k, v in values.items()]
         arr = DiagnosticArray(status=[status])
         arr.header.stamp = to_stamp(self.stage.t) if self.lockstep else \
