@@ -650,7 +650,8 @@ def report(rows: list[dict], rates: list[float]) -> tuple[str, list[dict]]:
 def platform_floor(duration_s: float, rate_hz: float = 1000.0,
                    threshold_s: float = 0.75e-3) -> dict:
     """How often the scheduler alone makes a 1 kHz deadline: a loop that does nothing but
-    sleep to each deadline, counting wake-ups later than ``threshold_s``."""
+    sleep to each deadline, counting wake-ups later than ``threshold_s``.
+    """
     period = 1.0 / rate_hz
     t0 = time.monotonic()
     deadline = t0 + period
