@@ -73,6 +73,7 @@ def record(loop, tmp_path, storage, sig, seconds=4.0):
 def test_clean_stop_closes_a_complete_bag(loop, tmp_path, storage, sig):
     bag, rec, _ = record(loop, tmp_path, storage, sig)
     out = rec.stdout.read()
+    print('\n' + out.strip().splitlines()[-1] if out.strip() else '')
     assert rec.returncode == 0, out
     assert (bag / 'metadata.yaml').exists()
     counts = bag_counts(bag)
@@ -149,5 +150,8 @@ def test_sigkill_loses_at_most_a_second_and_the_bag_is_restored(loop, tmp_path, 
     published_by_kill = max(s for w, s in seen if w <= t_kill)
     wall_of_last = min(w for w, s in seen if s >= last_recorded)
     lost_wall = t_kill - wall_of_last
+    print(f'\nSIGKILL ({storage}): kept {counts["/position"]} position samples '
+          f'({sum(counts.values())} messages); lost the last {lost_wall:.3f} s '
+          f'({(published_by_kill - last_recorded) / 1e6:.0f} samples)')
     assert published_by_kill >= last_recorded
     assert lost_wall <= 1.0, (lost_wall, counts)
