@@ -43,6 +43,7 @@ class Move:
     def __post_init__(self) -> None:
         if not (self.speed_m_per_s > 0 and self.accel_m_per_s2 > 0):
             raise ValueError('speed and acceleration must be > 0')
+        object.__setattr__(self, '_shape', self._profile())   # once, not at every sample
 
     def _profile(self) -> tuple[float, float, float, float, float]:
         dist = abs(self.end_m - self.start_m)
@@ -66,12 +67,12 @@ class Move:
     @property
     def duration_s(self) -> float:
         """Time from ``t0_s`` to arrival."""
-        _, t_acc, t_cru, t_dec, _ = self._profile()
+        _, t_acc, t_cru, t_dec, _ = self._shape
         return t_acc + t_cru + t_dec
 
     def evaluate(self, t: float) -> tuple[float, float, float]:
         """(position m, velocity m/s, acceleration m/s^2) at time ``t``."""
-        v, t_acc, t_cru, t_dec, dist = self._profile()
+        v, t_acc, t_cru, t_dec, dist = self._shape
         a = self.accel_m_per_s2
         sgn = 1.0 if self.end_m >= self.start_m else -1.0
         tau = t - self.t0_s
