@@ -34,18 +34,13 @@ import argparse
 import json
 import math
 import os
-import platform
-import shutil
 import signal
-import subprocess
 import sys
-import tempfile
 import threading
 import time
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-VENV_BIN = os.path.join(ROOT, '.venv', 'bin')
-CONFIG = os.path.join(ROOT, 'config')
+import benchproc
+from benchproc import Processes, reliable_qos, tail, wait_for
 
 CONFIGS = {
     'bare': 'bare ring',
@@ -71,32 +66,6 @@ def percentiles(latencies: list[float]) -> tuple[float | None, float | None]:
     return lat[len(lat) // 2], lat[int(0.99 * (len(lat) - 1))]
 
 
-def _qos_input():
-    from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
-    return QoSProfile(reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST,
-                      depth=1, durability=DurabilityPolicy.VOLATILE)
-
-
-def _qos_output(depth: int):
-    from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
-    return QoSProfile(reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST,
-                      depth=depth, durability=DurabilityPolicy.VOLATILE)
-
-
-# Every role spins with ``spin_once(timeout_sec=0.1)`` in a loop, as ``run_nodes`` does: with
-# the rclpy wheels in .venv, ``EventsExecutor.spin()`` delivers no message at all and ignores
-# SIGINT (``spin_once`` and ``spin_until_future_complete`` work).
-
-
-def _executor():
-    try:
-        from rclpy.experimental import EventsExecutor
-        return EventsExecutor(), 'events'
-    except ImportError:
-        from rclpy.executors import SingleThreadedExecutor
-        return SingleThreadedExecutor(), 'single'
-
-
 def _stamp_ns(stamp) -> int:
     return stamp.sec * 1_000_000_000 + stamp.nanosec
 
@@ -104,6 +73,11 @@ def _stamp_ns(stamp) -> int:
 # =============================================================================================
 # The bare ring (one role per process)
 # =============================================================================================
+
+# Every role spins with ``spin_once(timeout_sec=0.1)`` in a loop, as ``run_nodes`` does: with
+# the rclpy wheels in .venv, ``EventsExecutor.spin()`` delivers no message at all and ignores
+# SIGINT (``spin_once`` and ``spin_until_future_complete`` work).
+
 
 def role_stage(opts) -> int:
     """Timer-driven stage: publish position and force, time the voltage that answers."""
@@ -115,10 +89,10 @@ def role_stage(opts) -> int:
 
     rclpy.init()
     node = rclpy.create_node('bare_stage')
-    ex, kind = _executor()
+    ex, kind = benchproc.make_executor()
     ex.add_node(node)
-    pub_pos = node.create_publisher(PointStamped, 'position', _qos_output(opts.pub_depth))
-    pub_force = node.create_publisher(WrenchStamped, 'force', _qos_output(opts.pub_depth))
+    pub_pos = node.create_publisher(PointStamped, 'position', reliable_qos(opts.pub_depth))
+    pub_force = node.create_publisher(WrenchStamped, 'force', reliable_qos(opts.pub_depth))
     dt_ns = int(round(1e9 / opts.rate))
     st = {'k': 0, 'answered': True, 'current_ns': -1, 'sent': 0.0}
     ticks: list[float] = []           # wall time of every tick
@@ -165,7 +139,7 @@ def role_stage(opts) -> int:
         if len(sent_at) > 8:
             del sent_at[min(sent_at)]
 
-    node.create_subscription(Vector3Stamped, 'voltage', on_voltage, _qos_input())
+    node.create_subscription(Vector3Stamped, 'voltage', on_voltage, reliable_qos(1))
     code = 0
     try:
         deadline = time.monotonic() + opts.discovery_timeout
@@ -216,10 +190,10 @@ def role_relay(opts) -> int:
 
     rclpy.init()
     node = rclpy.create_node(f'bare_{opts.role}')
-    ex, _ = _executor()
+    ex, _ = benchproc.make_executor()
     ex.add_node(node)
     if opts.role == 'controller':
-        pub = node.create_publisher(WrenchStamped, 'control_effort', _qos_output(opts.pub_depth))
+        pub = node.create_publisher(WrenchStamped, 'control_effort', reliable_qos(opts.pub_depth))
         out = WrenchStamped()
         st = {'pos': -1, 'force': -1, 'last': -1}
 
@@ -239,10 +213,10 @@ def role_relay(opts) -> int:
             st['force'] = ns
             answer(msg.header.stamp, ns)
 
-        node.create_subscription(PointStamped, 'position', on_position, _qos_input())
-        node.create_subscription(WrenchStamped, 'force', on_force, _qos_input())
+        node.create_subscription(PointStamped, 'position', on_position, reliable_qos(1))
+        node.create_subscription(WrenchStamped, 'force', on_force, reliable_qos(1))
     else:
-        pub = node.create_publisher(Vector3Stamped, 'voltage', _qos_output(opts.pub_depth))
+        pub = node.create_publisher(Vector3Stamped, 'voltage', reliable_qos(opts.pub_depth))
         out = Vector3Stamped()
 
         def on_effort(msg) -> None:
@@ -250,9 +224,9 @@ def role_relay(opts) -> int:
             out.vector.x = 10.0
             pub.publish(out)
 
-        node.create_subscription(WrenchStamped, 'control_effort', on_effort, _qos_input())
+        node.create_subscription(WrenchStamped, 'control_effort', on_effort, reliable_qos(1))
     try:
-        while rclpy.ok():                     # not spin(): see the note at _executor()
+        while rclpy.ok():                     # not spin(): see the note above role_stage
             ex.spin_once(timeout_sec=0.1)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
@@ -266,131 +240,21 @@ def role_relay(opts) -> int:
 # The driver
 # =============================================================================================
 
-class Interrupted(Exception):
-    """SIGTERM or SIGINT to the benchmark: stop everything, then leave."""
-
-
-_SIGNALS = {'protected': 0, 'pending': None}
-
-
-class _Protected:
-    """While inside, a SIGINT/SIGTERM is held back (raised on leaving): starting and stopping
-    processes is never cut in the middle.
-    """
-
-    def __enter__(self) -> None:
-        _SIGNALS['protected'] += 1
-
-    def __exit__(self, *exc) -> None:
-        _SIGNALS['protected'] -= 1
-        if not _SIGNALS['protected'] and _SIGNALS['pending'] and exc[0] is None:
-            name, _SIGNALS['pending'] = _SIGNALS['pending'], None
-            raise Interrupted(name)
-
-
-def _on_signal(signum, frame) -> None:
-    name = signal.Signals(signum).name
-    if _SIGNALS['protected']:
-        _SIGNALS['pending'] = name
-        return
-    raise Interrupted(name)
-
-
-class Processes:
-    """Processes started by the benchmark; every one is stopped by its PID."""
-
-    def __init__(self, logdir: str, env: dict[str, str]) -> None:
-        self.logdir = logdir
-        self.env = env
-        self.procs: list[tuple[str, subprocess.Popen, str]] = []
-
-    def start(self, name: str, argv: list[str]) -> subprocess.Popen:
-        """Start ``argv``, output to ``<logdir>/<name>.log``."""
-        log = os.path.join(self.logdir, f'{name}.log')
-        with _Protected(), open(log, 'wb') as handle:
-            proc = subprocess.Popen(argv, stdout=handle, stderr=subprocess.STDOUT,
-                                    stdin=subprocess.DEVNULL, env=self.env, cwd=ROOT,
-                                    start_new_session=True)
-            self.procs.append((name, proc, log))
-        return proc
-
-    def check_alive(self, except_for: subprocess.Popen | None = None) -> None:
-        """Raise (with the log's tail) if a process ended on its own."""
-        for name, proc, log in self.procs:
-            if proc is not except_for and proc.poll() is not None:
-                raise RuntimeError(f'{name} exited with status {proc.returncode}: '
-                                   f'{tail(log)}')
-
-    def stop_all(self, timeout_s: float = 5.0) -> None:
-        """SIGINT every process, SIGKILL what is left after ``timeout_s``, reap them all."""
-        with _Protected():
-            self._stop_all(timeout_s)
-
-    def _stop_all(self, timeout_s: float) -> None:
-        for _, proc, _ in self.procs:
-            if proc.poll() is None:
-                try:
-                    proc.send_signal(signal.SIGINT)
-                except ProcessLookupError:
-                    pass
-        deadline = time.monotonic() + timeout_s
-        for _, proc, _ in self.procs:
-            try:
-                proc.wait(timeout=max(0.0, deadline - time.monotonic()))
-            except subprocess.TimeoutExpired:
-                pass
-        for _, proc, _ in self.procs:
-            if proc.poll() is None:
-                try:
-                    proc.kill()
-                except ProcessLookupError:
-                    pass
-                try:
-                    proc.wait(timeout=5.0)
-                except subprocess.TimeoutExpired:
-                    pass
-        self.procs = [(n, p, log) for n, p, log in self.procs if p.poll() is None]
-        if self.procs:
-            pids = ', '.join(f'{n} ({p.pid})' for n, p, _ in self.procs)
-            print(f'[bench] warning: could not stop {pids}', file=sys.stderr)
-
-
-def tail(path: str, lines: int = 6) -> str:
-    """The last lines of a log, on one line."""
-    try:
-        with open(path, encoding='utf-8', errors='replace') as handle:
-            text = handle.read().strip().splitlines()[-lines:]
-    except OSError:
-        return '(no log)'
-    return ' | '.join(text) or '(empty log)'
-
-
-class DiagMonitor:
+class DiagMonitor(benchproc.NodeThread):
     """Collects the stage's ``nanocube_sim: loop`` status from ``/diagnostics`` (1 Hz)."""
 
     def __init__(self, domain_id: int) -> None:
         from diagnostic_msgs.msg import DiagnosticArray
-        import rclpy
-        from rclpy.context import Context
         from rclpy.executors import SingleThreadedExecutor
         from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
-        from rclpy.signals import SignalHandlerOptions
 
-        self._rclpy = rclpy
-        self.ctx = Context()
-        rclpy.init(context=self.ctx, domain_id=domain_id,
-                   signal_handler_options=SignalHandlerOptions.NO)
-        self.node = rclpy.create_node('benchmark_monitor', context=self.ctx)
+        super().__init__(domain_id, 'benchmark_monitor')
         self.lock = threading.Lock()
         self.items: list[tuple[float, dict[str, str]]] = []
         qos = QoSProfile(reliability=ReliabilityPolicy.RELIABLE,
                          history=HistoryPolicy.KEEP_LAST, depth=10)
         self.node.create_subscription(DiagnosticArray, '/diagnostics', self._on_diag, qos)
-        self.ex = SingleThreadedExecutor(context=self.ctx)
-        self.ex.add_node(self.node)
-        self._stop = False
-        self.thread = threading.Thread(target=self._spin, daemon=True)
-        self.thread.start()
+        self.start_spinning(SingleThreadedExecutor(context=self.ctx))
 
     def _on_diag(self, msg) -> None:
         now = time.monotonic()
@@ -399,13 +263,6 @@ class DiagMonitor:
                 with self.lock:
                     self.items.append((now, {kv.key: kv.value for kv in status.values}))
 
-    def _spin(self) -> None:
-        while not self._stop and self.ctx.ok():
-            try:
-                self.ex.spin_once(timeout_sec=0.1)
-            except Exception:                 # context shut down under us
-                break
-
     def first_after(self, t: float, need_latency: bool = False):
         """The first status received at or after monotonic time ``t``, or None."""
         with self.lock:
@@ -413,29 +270,6 @@ class DiagMonitor:
                 if recv >= t and (not need_latency or 'latency_p50_s' in values):
                     return recv, values
         return None
-
-    def close(self) -> None:
-        """Stop the spin thread and the context."""
-        self._stop = True
-        self.thread.join(timeout=3.0)
-        try:
-            self.ex.shutdown(timeout_sec=1.0)
-            self.node.destroy_node()
-        finally:
-            self._rclpy.try_shutdown(context=self.ctx)
-
-
-def _wait_for(procs: Processes, what: str, timeout_s: float, probe):
-    """Poll ``probe()`` until it returns something, checking the processes stay up."""
-    deadline = time.monotonic() + timeout_s
-    while True:
-        got = probe()
-        if got is not None:
-            return got
-        procs.check_alive()
-        if time.monotonic() > deadline:
-            raise RuntimeError(f'timed out after {timeout_s:g} s waiting for {what}')
-        time.sleep(0.05)
 
 
 def write_params(workdir: str, rate: float) -> str:
@@ -467,10 +301,7 @@ pi_compensator:
     clock_mode: realtime
     use_sim_time: false
 """
-    path = os.path.join(workdir, f'bench_{rate:g}hz.yaml')
-    with open(path, 'w', encoding='utf-8') as handle:
-        handle.write(text)
-    return path
+    return benchproc.write_params_file(os.path.join(workdir, f'bench_{rate:g}hz.yaml'), text)
 
 
 def run_bare(opts, rate: float, procs: Processes, workdir: str) -> dict:
@@ -493,7 +324,7 @@ def run_bare(opts, rate: float, procs: Processes, workdir: str) -> dict:
         time.sleep(0.1)
     if stage.returncode != 0 or not os.path.exists(result):
         raise RuntimeError(f'bare stage exited with status {stage.returncode}: '
-                           f'{tail(os.path.join(procs.logdir, "bare_stage.log"))}')
+                           f'{tail(procs.log_of("bare_stage"))}')
     with open(result, encoding='utf-8') as handle:
         r = json.load(handle)
     r['window_s'] = round(r['window_s'], 3)
@@ -504,39 +335,25 @@ def run_nodes(opts, kind: str, rate: float, procs: Processes, monitor: DiagMonit
               weights: str) -> dict:
     """Our nodes at ``rate``, as separate processes or in one ``fp_stack``."""
     over = write_params(procs.logdir, rate)
-    common = os.path.join(CONFIG, 'common.yaml')
-
-    def files(*paths: str) -> list[str]:
-        out = []
-        for p in paths:
-            out += ['--params-file', p]
-        return out
-
-    cfg = {n: os.path.join(CONFIG, f'{n}.yaml')
-           for n in ('nanocube_sim', 'fp_controller', 'pi_compensator')}
     if kind == 'separate':
-        procs.start('pi_compensator', [os.path.join(VENV_BIN, 'pi_compensator'), '--ros-args']
-                    + files(common, cfg['pi_compensator'], weights, over))
-        procs.start('fp_controller', [os.path.join(VENV_BIN, 'fp_controller'), '--ros-args']
-                    + files(common, cfg['fp_controller'], over))
-        time.sleep(1.0)          # the peers up before the stage's timer starts
-        procs.start('nanocube_sim', [os.path.join(VENV_BIN, 'nanocube_sim'), '--ros-args']
-                    + files(common, cfg['nanocube_sim'], over))
+        benchproc.start_loop(procs, weights, over)
     else:
         rt = {'one_rt': ['--rt-priority', '50'], 'one_nogc': ['--no-gc']}.get(kind, [])
-        procs.start('fp_stack', [os.path.join(VENV_BIN, 'fp_stack'), '--nodes',
+        cfg = benchproc.NODE_PARAMS
+        procs.start('fp_stack', [os.path.join(benchproc.VENV_BIN, 'fp_stack'), '--nodes',
                                  'nanocube_sim,fp_controller,pi_compensator', *rt,
                                  '--ros-args']
-                    + files(common, cfg['nanocube_sim'], cfg['fp_controller'],
-                            cfg['pi_compensator'], weights, over))
+                    + benchproc.params_files(benchproc.COMMON_PARAMS, cfg['nanocube_sim'],
+                                             cfg['fp_controller'], cfg['pi_compensator'],
+                                             weights, over))
     # The loop runs once a diagnostics message carries a latency (a voltage answered).
-    t_loop, _ = _wait_for(procs, 'the loop to answer (stage diagnostics with a latency)',
-                          opts.startup_timeout + 5.0,
-                          lambda: monitor.first_after(0.0, need_latency=True))
-    t_a, a = _wait_for(procs, 'the diagnostics after the warm-up', opts.warmup + 10.0,
-                       lambda: monitor.first_after(t_loop + opts.warmup))
-    t_b, b = _wait_for(procs, 'the diagnostics at the end of the window', opts.duration + 10.0,
-                       lambda: monitor.first_after(t_a + opts.duration - 0.5))
+    t_loop, _ = wait_for(procs, 'the loop to answer (stage diagnostics with a latency)',
+                         opts.startup_timeout + 5.0,
+                         lambda: monitor.first_after(0.0, need_latency=True))
+    t_a, a = wait_for(procs, 'the diagnostics after the warm-up', opts.warmup + 10.0,
+                      lambda: monitor.first_after(t_loop + opts.warmup))
+    t_b, b = wait_for(procs, 'the diagnostics at the end of the window', opts.duration + 10.0,
+                      lambda: monitor.first_after(t_a + opts.duration - 0.5))
     procs.check_alive()
 
     def diff(key: str) -> int:
@@ -549,26 +366,6 @@ def run_nodes(opts, kind: str, rate: float, procs: Processes, monitor: DiagMonit
             'latency_p50_s': float(b['latency_p50_s']) if 'latency_p50_s' in b else None,
             'latency_p99_s': float(b['latency_p99_s']) if 'latency_p99_s' in b else None,
             'window_s': round(t_b - t_a, 3)}
-
-
-def make_weights(workdir: str, env: dict[str, str]) -> str:
-    """Identify the PI weights once (``simulate --out DIR --quiet``)."""
-    out = os.path.join(workdir, 'sim')
-    procs = Processes(workdir, env)
-    try:
-        proc = procs.start('simulate', [os.path.join(VENV_BIN, 'simulate'), '--out', out,
-                                        '--quiet'])
-        try:
-            proc.wait(timeout=600)
-        except subprocess.TimeoutExpired:
-            raise RuntimeError('simulate did not finish within 600 s') from None
-    finally:
-        procs.stop_all()
-    path = os.path.join(out, 'pi_weights.yaml')
-    if proc.returncode != 0 or not os.path.exists(path):
-        raise RuntimeError(f'simulate failed ({proc.returncode}): '
-                           f'{tail(os.path.join(workdir, "simulate.log"))}')
-    return path
 
 
 def check_installed() -> list[str]:
@@ -680,31 +477,21 @@ def driver(opts) -> int:
         print(f'benchmark_realtime: error: bad --configs {bad} or --rates {rates}',
               file=sys.stderr)
         return 2
-    for exe in ('nanocube_sim', 'fp_controller', 'pi_compensator', 'fp_stack', 'simulate'):
-        if not os.access(os.path.join(VENV_BIN, exe), os.X_OK):
-            print(f'benchmark_realtime: error: {VENV_BIN}/{exe} missing: run '
-                  'scripts/setup_venv.sh', file=sys.stderr)
-            return 2
-    signal.signal(signal.SIGTERM, _on_signal)
-    signal.signal(signal.SIGINT, _on_signal)
-    os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'   # the monitor, too
-    workdir = opts.workdir or tempfile.mkdtemp(prefix='piezo_bench_')
-    os.makedirs(workdir, exist_ok=True)
-    base_env = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST',
-                    PYTHONUNBUFFERED='1', RCUTILS_COLORIZED_OUTPUT='0')
+    if not benchproc.check_executables('benchmark_realtime', (
+            'nanocube_sim', 'fp_controller', 'pi_compensator', 'fp_stack', 'simulate')):
+        return 2
+    workdir, base_env = benchproc.prepare_run(opts.workdir, 'piezo_bench_')
     for w in check_installed():
         print(f'[bench] warning: {w}', file=sys.stderr)
     print(f'[bench] {len(configs)} configurations x {len(rates)} rates, {opts.duration:g} s '
           f'each after a {opts.warmup:g} s warm-up; {os.cpu_count()} CPUs, load average '
-          f'{" ".join(f"{x:.2f}" for x in os.getloadavg())}; logs in {workdir}', flush=True)
+          f'{benchproc.load_average()}; logs in {workdir}', flush=True)
     rows: list[dict] = []
-    failed = False
-    interrupted = False
     load_before = os.getloadavg()
-    try:
+    with benchproc.Run(opts, workdir, restore=(signal.SIGINT,)) as run:
         weights = None
         if any(c != 'bare' for c in configs):
-            weights = make_weights(workdir, base_env)
+            weights = benchproc.make_weights(workdir, base_env, timeout_s=600)
         index = 0
         for config in configs:
             for rate in rates:
@@ -732,7 +519,7 @@ def driver(opts) -> int:
                           f'{_us(row["latency_p50_s"])} us, p99 {_us(row["latency_p99_s"])} us'
                           f' ({time.monotonic() - t0:.0f} s)', flush=True)
                 except RuntimeError as exc:
-                    failed = True
+                    run.failed = True
                     row['error'] = str(exc)
                     print(f' FAILED: {exc}', flush=True)
                 finally:
@@ -740,18 +527,8 @@ def driver(opts) -> int:
                     if monitor is not None:
                         monitor.close()
                 rows.append(row)
-    except (Interrupted, KeyboardInterrupt) as exc:
-        interrupted = True
-        print(f'\n[bench] interrupted ({exc or "Ctrl-C"}): every process stopped',
-              file=sys.stderr)
-    except RuntimeError as exc:
-        failed = True
-        print(f'[bench] error: {exc}', file=sys.stderr)
-    finally:
-        signal.signal(signal.SIGINT, signal.SIG_DFL)
-    if interrupted:
-        if not opts.workdir and not opts.keep_logs:
-            shutil.rmtree(workdir, ignore_errors=True)
+    if run.interrupted:
+        run.discard_workdir()
         return 130
     table, targets = report(rows, rates)
     print()
@@ -767,19 +544,10 @@ def driver(opts) -> int:
         doc = {'settings': {'rates_hz': rates, 'duration_s': opts.duration,
                             'warmup_s': opts.warmup, 'configs': configs,
                             'bare_publisher_depth': opts.bare_pub_depth},
-               'machine': {'cpus': os.cpu_count(), 'platform': platform.platform(),
-                           'python': platform.python_version(),
-                           'load_average_before': load_before,
-                           'load_average_after': os.getloadavg()},
+               'machine': benchproc.machine(load_before),
                'results': rows, 'targets': targets}
-        with open(opts.json, 'w', encoding='utf-8') as handle:
-            json.dump(doc, handle, indent=2)
-        print(f'[bench] wrote {opts.json}')
-    if not failed and not opts.workdir and not opts.keep_logs:
-        shutil.rmtree(workdir, ignore_errors=True)
-    elif failed:
-        print(f'[bench] logs kept in {workdir}', file=sys.stderr)
-    return 1 if failed else 0
+        benchproc.write_json(opts.json, doc)
+    return run.finish()
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -800,9 +568,7 @@ def main(argv: list[str] | None = None) -> int:
                     help='ROS_DOMAIN_ID of the first configuration (then +1 each)')
     ap.add_argument('--startup-timeout', type=float, default=30.0,
                     help='seconds to wait for the processes to discover each other')
-    ap.add_argument('--workdir', help='keep params, weights and logs here (default: a temp '
-                                      'dir, removed unless something failed)')
-    ap.add_argument('--keep-logs', action='store_true', help='keep the temp dir')
+    benchproc.add_workdir_options(ap, 'params, weights and logs')
     ap.add_argument('--bare-pub-depth', type=int, default=1,
                     help='publisher history depth of the bare ring (default: 1)')
     # Internal: one process of the bare ring.

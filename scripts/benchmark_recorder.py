@@ -38,20 +38,14 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
-import shutil
 import signal
 import struct
-import subprocess
 import sys
-import tempfile
-import threading
 import time
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-VENV_BIN = os.path.join(ROOT, '.venv', 'bin')
-CONFIG = os.path.join(ROOT, 'config')
-LOOP_NODES = ('pi_compensator', 'fp_controller', 'nanocube_sim')
+import benchproc
+from benchproc import LOOP_NODES, Processes, sleep_checking, tail, wait_for
+
 #: per-sample topics (full names) and whether the stage publishes them (one per sample k)
 SAMPLE_TOPICS = (('/position', True), ('/force', True), ('/ground_truth/joint_states', True),
                  ('/control_effort', False), ('/voltage', False), ('/controller_state', False),
@@ -69,123 +63,8 @@ CLK_TCK = os.sysconf('SC_CLK_TCK')
 
 
 # =============================================================================================
-# Signals and processes
+# CPU time
 # =============================================================================================
-
-class Interrupted(Exception):
-    """SIGTERM or SIGINT to the benchmark: stop everything, then leave."""
-
-
-_SIGNALS = {'protected': 0, 'pending': None}
-
-
-class _Protected:
-    """While inside, a SIGINT/SIGTERM is held back (raised on leaving): starting and stopping
-    processes is never cut in the middle.
-    """
-
-    def __enter__(self) -> None:
-        _SIGNALS['protected'] += 1
-
-    def __exit__(self, *exc) -> None:
-        _SIGNALS['protected'] -= 1
-        if not _SIGNALS['protected'] and _SIGNALS['pending'] and exc[0] is None:
-            name, _SIGNALS['pending'] = _SIGNALS['pending'], None
-            raise Interrupted(name)
-
-
-def _on_signal(signum, frame) -> None:
-    name = signal.Signals(signum).name
-    if _SIGNALS['protected']:
-        _SIGNALS['pending'] = name
-        return
-    raise Interrupted(name)
-
-
-def tail(path: str, lines: int = 6) -> str:
-    """The last lines of a log, on one line."""
-    try:
-        with open(path, encoding='utf-8', errors='replace') as handle:
-            text = handle.read().strip().splitlines()[-lines:]
-    except OSError:
-        return '(no log)'
-    return ' | '.join(text) or '(empty log)'
-
-
-class Processes:
-    """Processes started by the benchmark; every one is stopped by its PID."""
-
-    def __init__(self, logdir: str, env: dict[str, str]) -> None:
-        self.logdir = logdir
-        self.env = env
-        self.procs: list[tuple[str, subprocess.Popen, str]] = []
-
-    def start(self, name: str, argv: list[str]) -> subprocess.Popen:
-        """Start ``argv`` in its own session, output to ``<logdir>/<name>.log``."""
-        log = os.path.join(self.logdir, f'{name}.log')
-        with _Protected(), open(log, 'wb') as handle:
-            proc = subprocess.Popen(argv, stdout=handle, stderr=subprocess.STDOUT,
-                                    stdin=subprocess.DEVNULL, env=self.env, cwd=ROOT,
-                                    start_new_session=True)
-            self.procs.append((name, proc, log))
-        return proc
-
-    def log_of(self, name: str) -> str:
-        """The log file of ``name``."""
-        return os.path.join(self.logdir, f'{name}.log')
-
-    def check_alive(self) -> None:
-        """Raise (with the log's tail) if a process ended on its own."""
-        for name, proc, log in self.procs:
-            if proc.poll() is not None:
-                raise RuntimeError(f'{name} exited with status {proc.returncode}: '
-                                   f'{tail(log)}')
-
-    def stop_one(self, proc: subprocess.Popen, timeout_s: float) -> int | None:
-        """SIGINT one process, SIGKILL it after ``timeout_s``; its exit status."""
-        with _Protected():
-            if proc.poll() is None:
-                try:
-                    proc.send_signal(signal.SIGINT)
-                except ProcessLookupError:
-                    pass
-                try:
-                    proc.wait(timeout=timeout_s)
-                except subprocess.TimeoutExpired:
-                    proc.kill()
-                    proc.wait(timeout=5.0)
-            return proc.returncode
-
-    def stop_all(self, timeout_s: float = 5.0) -> None:
-        """SIGINT every process, SIGKILL what is left after ``timeout_s``, reap them all."""
-        with _Protected():
-            for _, proc, _ in self.procs:
-                if proc.poll() is None:
-                    try:
-                        proc.send_signal(signal.SIGINT)
-                    except ProcessLookupError:
-                        pass
-            deadline = time.monotonic() + timeout_s
-            for _, proc, _ in self.procs:
-                try:
-                    proc.wait(timeout=max(0.0, deadline - time.monotonic()))
-                except subprocess.TimeoutExpired:
-                    pass
-            for _, proc, _ in self.procs:
-                if proc.poll() is None:
-                    try:
-                        proc.kill()
-                    except ProcessLookupError:
-                        pass
-                    try:
-                        proc.wait(timeout=5.0)
-                    except subprocess.TimeoutExpired:
-                        pass
-            left = [(n, p) for n, p, _ in self.procs if p.poll() is None]
-            if left:
-                pids = ', '.join(f'{n} ({p.pid})' for n, p in left)
-                print(f'[bench] warning: could not stop {pids}', file=sys.stderr)
-
 
 def cpu_ticks(pid: int) -> int | None:
     """CPU time (utime + stime, clock ticks) of a process: /proc/<pid>/stat fields 14, 15."""
@@ -209,27 +88,18 @@ def _stamp_of(data: bytes) -> int:
     return sec * 1_000_000_000 + nsec
 
 
-class Watcher:
+class Watcher(benchproc.NodeThread):
     """Raw, reliable, deep-queue subscriptions to the per-sample topics, in its own context
     and thread; keeps every stamp (and, for ``/position``, the wall time it arrived).
     """
 
+    close_errors = (Exception,)
+
     def __init__(self, domain_id: int, topics: list[str], depth: int) -> None:
         import importlib
 
-        import rclpy
-        from rclpy.context import Context
-        from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
-        from rclpy.signals import SignalHandlerOptions
-
-        self._rclpy = rclpy
-        self.ctx = Context()
-        rclpy.init(context=self.ctx, domain_id=domain_id,
-                   signal_handler_options=SignalHandlerOptions.NO)
-        self.node = rclpy.create_node('benchmark_recorder_watch', context=self.ctx)
-        qos = QoSProfile(reliability=ReliabilityPolicy.RELIABLE,
-                         history=HistoryPolicy.KEEP_LAST, depth=depth,
-                         durability=DurabilityPolicy.VOLATILE)
+        super().__init__(domain_id, 'benchmark_recorder_watch')
+        qos = benchproc.reliable_qos(depth)
         self.stamps: dict[str, list[int]] = {t: [] for t in topics}
         self.position_wall: list[float] = []           # arrival time of each /position
         for topic in topics:
@@ -237,18 +107,8 @@ class Watcher:
             msg_type = getattr(importlib.import_module(mod), cls)
             self.node.create_subscription(msg_type, topic, self._callback(topic), qos,
                                           raw=True)
-        try:
-            from rclpy.experimental import EventsExecutor
-            self.ex = EventsExecutor(context=self.ctx)
-            self.executor_kind = 'events'
-        except ImportError:
-            from rclpy.executors import SingleThreadedExecutor
-            self.ex = SingleThreadedExecutor(context=self.ctx)
-            self.executor_kind = 'single'
-        self.ex.add_node(self.node)
-        self._stop = False
-        self.thread = threading.Thread(target=self._spin, daemon=True)
-        self.thread.start()
+        ex, self.executor_kind = benchproc.make_executor(self.ctx)
+        self.start_spinning(ex)
 
     def _callback(self, topic: str):
         stamps = self.stamps[topic]
@@ -264,80 +124,34 @@ class Watcher:
             stamps.append(_stamp_of(data))
         return on_message
 
-    def _spin(self) -> None:
-        while not self._stop and self.ctx.ok():
-            try:
-                self.ex.spin_once(timeout_sec=0.1)
-            except Exception:                 # context shut down under us
-                break
-
     def subscribed(self, topic: str, node_name: str) -> bool:
         """Whether the graph shows a subscription of ``node_name`` on ``topic``."""
         return any(i.node_name == node_name
                    for i in self.node.get_subscriptions_info_by_topic(topic))
-
-    def close(self) -> None:
-        """Stop the spin thread and the context."""
-        self._stop = True
-        self.thread.join(timeout=3.0)
-        try:
-            self.ex.shutdown(timeout_sec=1.0)
-            self.node.destroy_node()
-        except Exception:
-            pass
-        finally:
-            self._rclpy.try_shutdown(context=self.ctx)
 
 
 # =============================================================================================
 # One mode
 # =============================================================================================
 
-def _files(*paths: str) -> list[str]:
-    out = []
-    for p in paths:
-        out += ['--params-file', p]
-    return out
-
-
 def write_overrides(logdir: str, mode: str, bag: str, storage: str) -> tuple[str, str]:
     """The loop's override params file and the recorder's, both passed LAST."""
-    loop = os.path.join(logdir, 'loop_overrides.yaml')
-    with open(loop, 'w', encoding='utf-8') as handle:
-        handle.write('# written by scripts/benchmark_recorder.py\n')
-        if mode == 'realtime':
-            for node in LOOP_NODES:
-                handle.write(f'{node}:\n  ros__parameters:\n    clock_mode: realtime\n'
-                             '    use_sim_time: false\n')
-        else:                                # lockstep: the nodes' defaults, stated
-            for node in LOOP_NODES:
-                handle.write(f'{node}:\n  ros__parameters:\n    clock_mode: lockstep\n')
-    rec = os.path.join(logdir, 'recorder.yaml')
-    with open(rec, 'w', encoding='utf-8') as handle:
-        handle.write('# written by scripts/benchmark_recorder.py\n'
-                     f'stage_recorder:\n  ros__parameters:\n    bag_path: {json.dumps(bag)}\n'
-                     f'    storage: {storage}\n'
-                     '    record_parameters_of: [nanocube_sim, fp_controller, pi_compensator]\n')
+    text = '# written by scripts/benchmark_recorder.py\n'
+    if mode == 'realtime':
+        for node in LOOP_NODES:
+            text += (f'{node}:\n  ros__parameters:\n    clock_mode: realtime\n'
+                     '    use_sim_time: false\n')
+    else:                                    # lockstep: the nodes' defaults, stated
+        for node in LOOP_NODES:
+            text += f'{node}:\n  ros__parameters:\n    clock_mode: lockstep\n'
+    loop = benchproc.write_params_file(os.path.join(logdir, 'loop_overrides.yaml'), text)
+    rec = benchproc.write_params_file(
+        os.path.join(logdir, 'recorder.yaml'),
+        '# written by scripts/benchmark_recorder.py\n'
+        f'stage_recorder:\n  ros__parameters:\n    bag_path: {json.dumps(bag)}\n'
+        f'    storage: {storage}\n'
+        '    record_parameters_of: [nanocube_sim, fp_controller, pi_compensator]\n')
     return loop, rec
-
-
-def _wait_for(procs: Processes, what: str, timeout_s: float, probe) -> None:
-    deadline = time.monotonic() + timeout_s
-    while not probe():
-        procs.check_alive()
-        if time.monotonic() > deadline:
-            raise RuntimeError(f'timed out after {timeout_s:g} s waiting for {what}')
-        time.sleep(0.05)
-
-
-def _sleep_checking(procs: Processes, seconds: float) -> None:
-    end = time.monotonic() + seconds
-    while True:
-        left = end - time.monotonic()
-        if left <= 0:
-            return
-        time.sleep(min(0.2, left))
-        procs.check_alive()
 
 
 def read_bag(bag: str, topics: list[str]) -> dict[str, list[int]]:
@@ -358,57 +172,42 @@ def run_mode(opts, mode: str, procs: Processes, weights: str, domain: int) -> di
     logdir = procs.logdir
     bag = os.path.join(logdir, 'bag')
     loop_over, rec_over = write_overrides(logdir, mode, bag, opts.storage)
-    common = os.path.join(CONFIG, 'common.yaml')
-    cfg = {n: os.path.join(CONFIG, f'{n}.yaml') for n in LOOP_NODES}
     topics = [t for t, _ in SAMPLE_TOPICS] if opts.watch == 'all' else ['/position']
     watcher = Watcher(domain, topics, opts.watch_depth)
     try:
-        pids = {}
-        pids['pi_compensator'] = procs.start('pi_compensator', [
-            os.path.join(VENV_BIN, 'pi_compensator'), '--ros-args',
-            *_files(common, cfg['pi_compensator'], weights, loop_over)])
-        pids['fp_controller'] = procs.start('fp_controller', [
-            os.path.join(VENV_BIN, 'fp_controller'), '--ros-args',
-            *_files(common, cfg['fp_controller'], loop_over)])
-        time.sleep(1.0)                      # the peers up before the stage starts
-        pids['nanocube_sim'] = procs.start('nanocube_sim', [
-            os.path.join(VENV_BIN, 'nanocube_sim'), '--ros-args',
-            *_files(common, cfg['nanocube_sim'], loop_over)])
+        pids = benchproc.start_loop(procs, weights, loop_over)
 
         def flowing() -> bool:
             pos = watcher.stamps['/position']
             return len(pos) > 50 and (opts.watch != 'all' or len(watcher.stamps['/voltage']) > 50)
-        _wait_for(procs, 'the loop to run (position and voltage samples)',
-                  opts.startup_timeout, flowing)
-        _sleep_checking(procs, opts.settle)
+        wait_for(procs, 'the loop to run (position and voltage samples)',
+                 opts.startup_timeout, flowing)
+        sleep_checking(procs, opts.settle)
 
-        rec = procs.start('stage_recorder', [
-            os.path.join(VENV_BIN, 'stage_recorder'), '--ros-args', *_files(common, rec_over)])
+        rec = procs.start('stage_recorder', benchproc.node_argv(
+            'stage_recorder', benchproc.COMMON_PARAMS, rec_over))
         rec_topics = [t for t, _ in SAMPLE_TOPICS]
-        _wait_for(procs, 'the recorder to subscribe', opts.startup_timeout,
-                  lambda: all(watcher.subscribed(t, 'stage_recorder') for t in rec_topics))
-        _sleep_checking(procs, opts.settle)   # matching done, parameters collected
+        wait_for(procs, 'the recorder to subscribe', opts.startup_timeout,
+                 lambda: all(watcher.subscribed(t, 'stage_recorder') for t in rec_topics))
+        sleep_checking(procs, opts.settle)    # matching done, parameters collected
 
         all_pids = {name: p.pid for name, p in pids.items()}
         all_pids['stage_recorder'] = rec.pid
         all_pids['benchmark (watcher)'] = os.getpid()
         c0 = {n: cpu_ticks(pid) for n, pid in all_pids.items()}
         t0 = time.monotonic()
-        _sleep_checking(procs, opts.duration)
+        sleep_checking(procs, opts.duration)
         c1 = {n: cpu_ticks(pid) for n, pid in all_pids.items()}
         t1 = time.monotonic()
         # What the loop stamped <= s1 but sent after t1 (the controller's answers to the last
         # samples) reaches the recorder before it is stopped.
-        _sleep_checking(procs, opts.tail_grace)
+        sleep_checking(procs, opts.tail_grace)
 
         code = procs.stop_one(rec, opts.stop_timeout)
         rec_out = tail(procs.log_of('stage_recorder'), 3)
         if code != 0:
             raise RuntimeError(f'stage_recorder exited with status {code}: {rec_out}')
-        for name, p in pids.items():
-            if p.poll() is not None:
-                raise RuntimeError(f'{name} exited with status {p.returncode}: '
-                                   f'{tail(procs.log_of(name))}')
+        procs.check_alive(except_for=rec)
     finally:
         watcher.close()
         procs.stop_all()
@@ -511,26 +310,6 @@ def run_mode(opts, mode: str, procs: Processes, weights: str, domain: int) -> di
 # The driver
 # =============================================================================================
 
-def make_weights(workdir: str, env: dict[str, str]) -> str:
-    """Identify the PI weights once (``simulate --out DIR --quiet``)."""
-    out = os.path.join(workdir, 'sim')
-    procs = Processes(workdir, env)
-    try:
-        proc = procs.start('simulate', [os.path.join(VENV_BIN, 'simulate'), '--out', out,
-                                        '--quiet'])
-        try:
-            proc.wait(timeout=900)
-        except subprocess.TimeoutExpired:
-            raise RuntimeError('simulate did not finish within 900 s') from None
-    finally:
-        procs.stop_all()
-    path = os.path.join(out, 'pi_weights.yaml')
-    if proc.returncode != 0 or not os.path.exists(path):
-        raise RuntimeError(f'simulate failed ({proc.returncode}): '
-                           f'{tail(os.path.join(workdir, "simulate.log"))}')
-    return path
-
-
 def _f(value, fmt: str) -> str:
     return '-' if value is None else format(value, fmt)
 
@@ -590,26 +369,17 @@ def driver(opts) -> int:
     if not modes or any(m not in ('lockstep', 'realtime') for m in modes):
         print(f'benchmark_recorder: error: bad --modes {opts.modes!r}', file=sys.stderr)
         return 2
-    for exe in (*LOOP_NODES, 'stage_recorder', 'simulate'):
-        if not os.access(os.path.join(VENV_BIN, exe), os.X_OK):
-            print(f'benchmark_recorder: error: {VENV_BIN}/{exe} missing: run '
-                  'scripts/setup_venv.sh', file=sys.stderr)
-            return 2
-    signal.signal(signal.SIGTERM, _on_signal)
-    signal.signal(signal.SIGINT, _on_signal)
-    os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'   # the watcher, too
-    workdir = opts.workdir or tempfile.mkdtemp(prefix='piezo_bench_rec_')
-    os.makedirs(workdir, exist_ok=True)
-    base_env = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST',
-                    PYTHONUNBUFFERED='1', RCUTILS_COLORIZED_OUTPUT='0')
+    if not benchproc.check_executables('benchmark_recorder',
+                                       (*LOOP_NODES, 'stage_recorder', 'simulate')):
+        return 2
+    workdir, base_env = benchproc.prepare_run(opts.workdir, 'piezo_bench_rec_')
     print(f'[bench] recorder ({opts.storage}) on the 1 kHz loop, modes {", ".join(modes)}, '
           f'{opts.duration:g} s each; {os.cpu_count()} CPUs, load average '
-          f'{" ".join(f"{x:.2f}" for x in os.getloadavg())}; work dir {workdir}', flush=True)
+          f'{benchproc.load_average()}; work dir {workdir}', flush=True)
     rows: list[dict] = []
-    failed = interrupted = False
     load_before = os.getloadavg()
-    try:
-        weights = make_weights(workdir, base_env)
+    with benchproc.Run(opts, workdir, restore=(signal.SIGINT, signal.SIGTERM)) as run:
+        weights = benchproc.make_weights(workdir, base_env, timeout_s=900)
         for index, mode in enumerate(modes):
             domain = opts.domain_base + index
             logdir = os.path.join(workdir, mode)
@@ -623,25 +393,14 @@ def driver(opts) -> int:
                       f'{row["dropped"]} dropped, recorder {row["recorder_cpu_pct_core"]:.1f} '
                       f'% of a core ({time.monotonic() - t_start:.0f} s)', flush=True)
             except RuntimeError as exc:
-                failed = True
+                run.failed = True
                 row = {'mode': mode, 'domain_id': domain, 'error': str(exc)}
                 print(f' FAILED: {exc}', flush=True)
             finally:
                 procs.stop_all()
             rows.append(row)
-    except (Interrupted, KeyboardInterrupt) as exc:
-        interrupted = True
-        print(f'\n[bench] interrupted ({exc or "Ctrl-C"}): every process stopped',
-              file=sys.stderr)
-    except RuntimeError as exc:
-        failed = True
-        print(f'[bench] error: {exc}', file=sys.stderr)
-    finally:
-        signal.signal(signal.SIGINT, signal.SIG_DFL)
-        signal.signal(signal.SIGTERM, signal.SIG_DFL)
-    if interrupted:
-        if not opts.workdir and not opts.keep_logs:
-            shutil.rmtree(workdir, ignore_errors=True)
+    if run.interrupted:
+        run.discard_workdir()
         return 130
     print()
     print(table(rows))
@@ -660,19 +419,10 @@ def driver(opts) -> int:
                             'modes': modes, 'settle_s': opts.settle, 'watch': opts.watch,
                             'watch_depth': opts.watch_depth, 'tail_grace_s': opts.tail_grace,
                             'control_rate_hz': 1000.0},
-               'machine': {'cpus': os.cpu_count(), 'platform': platform.platform(),
-                           'python': platform.python_version(),
-                           'load_average_before': load_before,
-                           'load_average_after': os.getloadavg()},
+               'machine': benchproc.machine(load_before),
                'results': rows}
-        with open(opts.json, 'w', encoding='utf-8') as handle:
-            json.dump(doc, handle, indent=2)
-        print(f'[bench] wrote {opts.json}')
-    if not failed and not opts.workdir and not opts.keep_logs:
-        shutil.rmtree(workdir, ignore_errors=True)
-    elif failed:
-        print(f'[bench] logs kept in {workdir}', file=sys.stderr)
-    return 1 if failed else 0
+        benchproc.write_json(opts.json, doc)
+    return run.finish()
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -704,9 +454,7 @@ def main(argv: list[str] | None = None) -> int:
                     help='seconds to wait for the loop to run and the recorder to subscribe')
     ap.add_argument('--stop-timeout', type=float, default=30.0,
                     help='seconds the recorder may take to close the bag after SIGINT')
-    ap.add_argument('--workdir', help='keep weights, params, bags and logs here (default: a '
-                                      'temp dir, removed unless something failed)')
-    ap.add_argument('--keep-logs', action='store_true', help='keep the temp dir')
+    benchproc.add_workdir_options(ap, 'weights, params, bags and logs')
     opts = ap.parse_args(argv)
     if opts.duration <= 0 or opts.settle < 0 or opts.tail_grace < 0:
         ap.error('--duration must be > 0, --settle and --tail-grace >= 0')
