@@ -462,10 +462,14 @@ def save_weights(path: str, model: ModifiedPI, node: str = 'pi_compensator',
         yaml.safe_dump({node: {'ros__parameters': nested}}, handle, sort_keys=False)
 
 
+#: The parameters that hold an identified model (``pi_compensator`` declares them).
+WEIGHT_PARAMS = ('pi.thresholds_v', 'pi.weights_m_per_v', 'pi.offset_m',
+                 'pi.deadzone_breakpoints_m', 'pi.deadzone_slopes')
+
+
 def model_from_params(params: dict, v0: float = 0.0) -> ModifiedPI:
     """Build the model from flat parameters (``pi.thresholds_v`` ...), checking every field."""
-    names = ['pi.thresholds_v', 'pi.weights_m_per_v', 'pi.offset_m',
-             'pi.deadzone_breakpoints_m', 'pi.deadzone_slopes']
+    names = list(WEIGHT_PARAMS)
     for name in names:
         if name not in params:
             raise ConfigError(name, 'missing: identify the stage first (pi_identify/simulate)')

@@ -17,7 +17,7 @@ from rclpy.node import Node
 
 from ..compensator import Compensator, CompensatorParams
 from ..errors import ConfigError
-from ..hysteresis import model_from_params
+from ..hysteresis import model_from_params, WEIGHT_PARAMS
 from .common import (
     DIAG_QOS,
     input_qos,
@@ -30,8 +30,7 @@ from .messages import stamp_ns
 
 __all__ = ['PiCompensator', 'main']
 
-WEIGHTS = ('pi.thresholds_v', 'pi.weights_m_per_v', 'pi.offset_m', 'pi.deadzone_breakpoints_m',
-           'pi.deadzone_slopes')
+WEIGHTS = WEIGHT_PARAMS
 
 
 class PiCompensator(Node):
