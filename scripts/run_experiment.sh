@@ -108,6 +108,10 @@ nanocube_sim:
   ros__parameters:
     clock_mode: $MODE
     use_sim_time: false
+    # lockstep: start the loop only once everybody listens (controller, monitor, recorder)
+    lockstep_min_subscribers: 3
+    lockstep_wait_nodes: [fp_controller, pi_compensator, cell_task, run_monitor, stage_recorder]
+    lockstep_grace_s: 1.0
 pi_compensator:
   ros__parameters:
     use_sim_time: $SIM_TIME

@@ -69,6 +69,16 @@ class NanocubeSim(Node):
         self.retry_s = declare_extra(self, 'lockstep_retry_s', 0.5,
                                      're-send an unanswered sample before the loop runs [s]',
                                      0.01, 60.0)
+        self.min_subscribers = declare_extra(
+            self, 'lockstep_min_subscribers', 1, 'lockstep: start only when this many '
+            'subscribers (controller, recorder, monitor ...) are matched on position', 1, 1000)
+        self.wait_nodes = declare_extra(
+            self, 'lockstep_wait_nodes', [''], 'lockstep: start only when these nodes are up '
+            '(and lockstep_grace_s later, so that their subscriptions are matched)')
+        self.wait_nodes = [n for n in self.wait_nodes if n]
+        self.grace_s = declare_extra(self, 'lockstep_grace_s', 0.5, 'see lockstep_wait_nodes [s]',
+                                     0.0, 60.0)
+        self._ready_since = None
         self.max_samples = declare_extra(self, 'max_samples', 0,
                                          'stop publishing after this many samples (0: never)',
                                          0, 2 ** 31 - 1)
@@ -159,8 +169,9 @@ class NanocubeSim(Node):
         """Start the loop once peers are there; re-send or time out an unanswered sample."""
         now = time.monotonic()
         if not self._running:
-            if (self.count_publishers('voltage') > 0 and self.count_subscribers('position') > 0
-                    and now - self._sent_wall >= self.retry_s):
+            if not self._peers_ready(now):
+                return
+            if now - self._sent_wall >= self.retry_s:
                 self.publish_sample()
             return
         if not self._answered and now - self._sent_wall > self.command_timeout_s:
@@ -171,6 +182,20 @@ class NanocubeSim(Node):
                 f'{self.safe_voltage_v:g} V', throttle_duration_sec=5.0)
             self._advance(self.safe_voltage_v)
             self.publish_sample()
+
+    def _peers_ready(self, now: float) -> bool:
+        """Everybody the run needs is there (checked only before the loop starts)."""
+        ready = (self.count_publishers('voltage') > 0
+                 and self.count_subscribers('position') >= self.min_subscribers)
+        if ready and self.wait_nodes:
+            present = {n for n, _ in self.get_node_names_and_namespaces()}
+            ready = all(n in present for n in self.wait_nodes)
+        if not ready:
+            self._ready_since = None
+            return False
+        if self._ready_since is None:
+            self._ready_since = now
+        return now - self._ready_since >= (self.grace_s if self.wait_nodes else 0.0)
 
     # -- realtime -------------------------------------------------------------------------------
     def on_realtime_tick(self) -> None:
