@@ -6,7 +6,6 @@ import dataclasses
 import math
 
 from .config import check_range
-from .errors import ConfigError
 from .hysteresis import InverseModifiedPI, ModifiedPI
 
 __all__ = ['CompensatorParams', 'Compensator']
@@ -74,9 +73,3 @@ class Compensator:
         self.voltage = v
         return v
 
-
-def check_matching_rates(controller_rate: float, stage_rate: float) -> None:
-    """The controller and the stage must agree on the control rate."""
-    if controller_rate != stage_rate:
-        raise ConfigError('control_rate_hz', f'controller {controller_rate:g} Hz and stage '
-                          f'{stage_rate:g} Hz differ')

@@ -19,7 +19,7 @@ from .errors import ConfigError
 
 __all__ = [
     'flatten', 'load_params_files', 'node_params', 'settings_from_params',
-    'settings_to_params', 'check_range', 'check_finite', 'build_settings',
+    'field_kind', 'check_range', 'check_finite', 'build_settings',
 ]
 
 _WILDCARDS = ('/**', '**')
@@ -124,28 +124,20 @@ def settings_from_params(cls: type, params: Mapping[str, Any], prefix: str = '',
             if strict and '.' not in short:
                 raise ConfigError(name, f'unknown parameter for {cls.__name__}')
             continue
-        kind = _field_kind(known[short])
+        kind = field_kind(known[short])
         values[short] = _coerce(name, value, kind)
     obj = cls(**values)
     obj.validate()
     return obj
 
 
-def _field_kind(field: dataclasses.Field) -> type:
+def field_kind(field: dataclasses.Field) -> type:
+    """The Python type of a settings field (float, int, bool, str or tuple)."""
     annotation = field.type if isinstance(field.type, str) else getattr(field.type, '__name__', '')
     annotation = str(annotation)
     if annotation.startswith('tuple'):
         return tuple
     return {'float': float, 'int': int, 'bool': bool, 'str': str}.get(annotation, object)
-
-
-def settings_to_params(obj: Any, prefix: str = '') -> dict[str, Any]:
-    """The flat parameter dictionary of a settings dataclass (inverse of the above)."""
-    out = {}
-    for f in dataclasses.fields(obj):
-        value = getattr(obj, f.name)
-        out[prefix + f.name] = list(value) if isinstance(value, tuple) else value
-    return out
 
 
 def check_finite(field: str, value: float) -> None:

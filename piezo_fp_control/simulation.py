@@ -19,7 +19,7 @@ from typing import Any, Callable, Mapping
 
 import numpy as np
 
-from .compensator import check_matching_rates, Compensator, CompensatorParams
+from .compensator import Compensator, CompensatorParams
 from .config import build_settings, check_range, load_params_files
 from .control import ControllerParams, FPController
 from .errors import ConfigError
@@ -76,8 +76,11 @@ class SimConfig:
 
     def validate(self) -> None:
         """Cross-node consistency (each dataclass already checked itself)."""
-        check_matching_rates(self.controller.control_rate_hz, self.stage.control_rate_hz)
-        check_matching_rates(self.compensator.control_rate_hz, self.stage.control_rate_hz)
+        for node, rate in (('controller', self.controller.control_rate_hz),
+                           ('compensator', self.compensator.control_rate_hz)):
+            if rate != self.stage.control_rate_hz:
+                raise ConfigError('control_rate_hz', f'{node} {rate:g} Hz and stage '
+                                  f'{self.stage.control_rate_hz:g} Hz differ')
         for name in ('v_min_v', 'v_max_v', 'v_home_v'):
             if getattr(self.compensator, name) != getattr(self.stage, name):
                 raise ConfigError(name, 'stage and compensator disagree')

@@ -20,7 +20,7 @@ from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
-from ..config import load_params_files
+from ..config import field_kind, load_params_files
 from ..errors import ConfigError
 from ..schema import spec_for
 
@@ -62,11 +62,6 @@ def _descriptor(name: str, spec, kind: type) -> ParameterDescriptor:
     return d
 
 
-def _kind(field: dataclasses.Field) -> type:
-    name = field.type if isinstance(field.type, str) else field.type.__name__
-    return {'float': float, 'int': int, 'bool': bool, 'str': str}[name]
-
-
 def _fail_declare(node: Node, name: str, exc: Exception) -> NodeExit:
     text = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
     return NodeExit(2, f'{node.get_name()}: bad parameter {name}: {text}')
@@ -102,7 +97,7 @@ class SettingsBinding:
         base = defaults if defaults is not None else cls()
         values = {}
         for name, field in self.fields.items():
-            kind = _kind(field)
+            kind = field_kind(field)
             spec = spec_for(cls, name, live=name in self.live)
             try:
                 node.declare_parameter(name, getattr(base, name),

@@ -129,15 +129,11 @@ class FpController(Node):
 
     def on_pos_ref(self, msg: JointTrajectory) -> None:
         """A new position reference segment."""
-        seg = self._segment(msg)
-        if seg is not None:
-            self.position_segment = seg
+        self.position_segment = self._segment(msg) or self.position_segment
 
     def on_force_ref(self, msg: JointTrajectory) -> None:
         """A new force reference segment."""
-        seg = self._segment(msg)
-        if seg is not None:
-            self.force_segment = seg
+        self.force_segment = self._segment(msg) or self.force_segment
 
     def on_phase(self, msg: Header) -> None:
         """The sequencer's phase."""

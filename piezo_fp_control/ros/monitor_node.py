@@ -21,7 +21,7 @@ from std_msgs.msg import Header
 from ..metrics import assemble_series, compute_summary
 from ..supervisor import Phase
 from .common import declare_extra, run_nodes, SAMPLE_QOS
-from .messages import stamp_ns
+from .messages import from_stamp, stamp_ns
 
 __all__ = ['RunMonitor', 'main']
 
@@ -73,14 +73,14 @@ class RunMonitor(Node):
     def on_phase(self, msg: Header) -> None:
         """Phase events (stamped with the phase start)."""
         name = msg.frame_id.upper()
-        stamp = msg.stamp.sec + msg.stamp.nanosec * 1e-9
+        stamp = from_stamp(msg.stamp)
         if name not in Phase.__members__:
             return
         if not self.events or self.events[-1] != (stamp, name):
             if name != 'IDLE':
                 self.events.append((stamp, name))
         if name == 'DONE' and self.t_done is None:
-            self.t_done = msg.stamp.sec * 1_000_000_000 + msg.stamp.nanosec
+            self.t_done = stamp_ns(msg.stamp)
             self._t_done_seen = time.monotonic()
 
     def check(self) -> None:
