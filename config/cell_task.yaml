@@ -16,3 +16,4 @@ cell_task:
     retract_speed_m_per_s: 50.0e-6
     retract_accel_m_per_s2: 2.5e-3
     final_settle_s: 0.2
+    loop_pause_timeout_s: 2.0          # realtime: a degraded loop pauses the approach this long at most

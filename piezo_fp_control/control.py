@@ -50,12 +50,47 @@ from .errors import ConfigError
 from .supervisor import Mode, Phase, SwitchingSupervisor
 from .trajectory import HermiteSpline, RetractPlan
 
-__all__ = ['ControllerParams', 'HighGainObserver', 'FPController', 'sat']
+__all__ = ['ControllerParams', 'HighGainObserver', 'FPController', 'DriveState', 'sat',
+           'drive_limit_sign']
+
+#: The longest gap between two processed samples that the laws integrate over, in control
+#: periods: a longer one (a stalled loop) counts as this long, so a pause never makes an
+#: integral jump (the loop-health layer reacts to such gaps; see :mod:`.loophealth`).
+MAX_GAP_PERIODS = 10
 
 
 def sat(x: float) -> float:
     """Saturation: ``x`` clipped to [-1, 1]."""
     return 1.0 if x > 1.0 else (-1.0 if x < -1.0 else x)
+
+
+def drive_limit_sign(voltage_v: float, v_min_v: float, v_max_v: float) -> int:
+    """+1 if the drive is at its upper limit (it cannot push harder), -1 at the lower limit,
+    0 in between (a relative tolerance of 1e-9 of the range).
+    """
+    tol = 1e-9 * (v_max_v - v_min_v)
+    if voltage_v >= v_max_v - tol:
+        return 1
+    if voltage_v <= v_min_v + tol:
+        return -1
+    return 0
+
+
+@dataclasses.dataclass(frozen=True, slots=True)
+class DriveState:
+    """What the drive did with the controller's commands: the anti-windup input.
+
+    ``limit``: +1 when the applied command is held at the upper limit of the drive (range or
+    slew limit: more effort would not be applied), -1 at the lower limit, 0 otherwise.
+    ``applied``: False while the stage is not applying the controller's recent commands
+    (loop not closed yet, commands late or lost, the stage's own safety in charge).
+    """
+
+    limit: int = 0
+    applied: bool = True
+
+
+_FREE_DRIVE = DriveState()
 
 
 @dataclasses.dataclass(frozen=True)
@@ -140,12 +175,24 @@ class HighGainObserver:
         """Start at position ``x`` with velocity ``v``."""
         self.x, self.v = x, v
 
-    def update(self, y: float) -> tuple[float, float]:
-        """Feed a measurement; returns (position, velocity) estimates."""
-        xp = self.x + self.dt * self.v
+    def update(self, y: float, dt: float | None = None) -> tuple[float, float]:
+        """Feed a measurement taken ``dt`` after the previous one (default: the nominal
+        period); returns (position, velocity) estimates.
+
+        For another period the gains are those of the continuous observer discretised at
+        ``dt``, capped at g1 <= 1, g2 <= 1 (per-sample gains inside the stability region
+        0 < g1 < 2, 0 < g2 < 4 - 2 g1), so a long gap never makes the estimate diverge.
+        """
+        if dt is None or dt == self.dt:
+            g1, g2, h = self.g1, self.g2, self.dt
+        else:
+            h = dt
+            g1 = min(self.g1 * dt / self.dt, 1.0)
+            g2 = min(self.g2 * self.dt * (dt / self.dt) ** 2, 1.0) / dt
+        xp = self.x + h * self.v
         r = y - xp
-        self.x = xp + self.g1 * r
-        self.v += self.g2 * r
+        self.x = xp + g1 * r
+        self.v += g2 * r
         return self.x, self.v
 
 
@@ -214,6 +261,10 @@ class FPController:
         self.last_u = self.p.nominal_stiffness_n_per_m * position_m
         self.x_ref = position_m
         self.v_ref = 0.0
+        self._t_prev: float | None = None
+        self._last_out: ControlOutput | None = None
+        self.last_dt = self.dt
+        self.counts = {'repeated': 0, 'out_of_order': 0, 'gaps': 0, 'frozen_integrals': 0}
 
     @property
     def mode(self) -> Mode:
@@ -261,14 +312,49 @@ class FPController:
         return -p.eta_3_n * sat(s / p.boundary_layer_2_m_per_s) - p.eta_4_n_s_per_m * s
 
     # -- one sample ---------------------------------------------------------------------------
+    def period(self, t: float) -> float | None:
+        """The period since the last processed sample (the nominal one, bit for bit, when
+        it is within 1 ppm of it; at most ``MAX_GAP_PERIODS`` periods); None when ``t`` is
+        not after the last processed sample (a repeated or out-of-order sample).
+        """
+        if self._t_prev is None:
+            return self.dt
+        dt = t - self._t_prev
+        if dt <= 0.0:
+            return None
+        if abs(dt - self.dt) <= 1e-6 * self.dt:
+            return self.dt
+        if dt > 1.5 * self.dt:
+            self.counts['gaps'] += 1
+        return min(dt, MAX_GAP_PERIODS * self.dt)
+
     def step(self, t: float, position_m: float, force_n: float, phase: Phase,
-             position_segment, force_segment) -> ControlOutput:
-        """One control sample: measurements in, control effort ``u`` (N) out."""
+             position_segment, force_segment, drive: DriveState = _FREE_DRIVE
+             ) -> ControlOutput:
+        """One control sample taken at time ``t``: measurements in, control effort ``u`` (N)
+        out.
+
+        Written for the period actually elapsed since the last processed sample (libfranka
+        style): the observer, both integrals and the tracker integrate over it, and the
+        references are evaluated at ``t``. A sample that is not newer than the last one
+        (repeated, out of order) changes nothing and gets the last output again.
+
+        Anti-windup (``drive``): conditional integration. An integral is frozen while the
+        commands are not applied, and while the drive is at the limit in the direction in
+        which that integral's increment would push it.
+        """
+        dt = self.period(t)
+        if dt is None:
+            self.counts['repeated' if t == self._t_prev else 'out_of_order'] += 1
+            if self._last_out is not None:
+                return dataclasses.replace(self._last_out, switched=False)
+            dt = self.dt
+        self._t_prev = t
+        self.last_dt = dt
         p = self.p
-        dt = self.dt
         if not self.tripped:
             self._segment_seen = position_segment
-        x_hat, v_hat = self.observer.update(position_m)
+        x_hat, v_hat = self.observer.update(position_m, dt)
         if force_n > p.force_limit_n and not self.tripped:
             self._trip(t, x_hat, force_n)
             phase = Phase.ABORT                  # leaves force mode at once, bumplessly
@@ -291,8 +377,13 @@ class FPController:
                 self.u_hold = u_prev - self._force_terms(position_m, v_hat, force_n, fd)
                 self.x_ref, self.v_ref = xd, vd
             else:
-                self.int_f += (force_n - fd) * dt
-                self._track(x_hat, v_hat)
+                # u falls as int_f grows: at the upper limit a negative increment would push
+                # harder, at the lower limit a positive one pull harder
+                if drive.applied and drive.limit * (force_n - fd) >= 0:
+                    self.int_f += (force_n - fd) * dt
+                else:
+                    self.counts['frozen_integrals'] += 1
+                self._track(x_hat, v_hat, dt)
             s_f = self._s_f(position_m, v_hat)
             u = self._force_terms(position_m, v_hat, force_n, fd) + self._robust_f(s_f) \
                 + self.u_hold
@@ -309,12 +400,17 @@ class FPController:
             else:
                 xd, vd, ad = self._position_reference(t, position_segment)
                 e, ed, base = self._position_terms(position_m, v_hat, xd, vd, ad)
-                self.int_e += e * dt
+                if drive.applied and drive.limit * e <= 0:     # u grows with int_e
+                    self.int_e += e * dt
+                else:
+                    self.counts['frozen_integrals'] += 1
             s_p = ed + p.lambda_1_per_s * e + p.lambda_2_per_s2 * self.int_e
             u = base + self._robust_p(s_p)
             self.x_ref, self.v_ref = xd, vd
         self.last_u = u
-        return ControlOutput(u, mode, switched, self.x_ref, self.v_ref, fd, s_p, s_f)
+        out = ControlOutput(u, mode, switched, self.x_ref, self.v_ref, fd, s_p, s_f)
+        self._last_out = out
+        return out
 
     def _trip(self, t: float, x_hat: float, force_n: float) -> None:
         """Force above ``force_limit_n``: retract by ``safety_retract_m`` in position mode
@@ -329,7 +425,7 @@ class FPController:
                                         10 * p.safety_retract_speed_m_per_s)
         self.last_trip = (t, force_n)
 
-    def _track(self, x_hat: float, v_hat: float) -> None:
+    def _track(self, x_hat: float, v_hat: float, dt: float) -> None:
         """Force mode: the desired position follows the actual one.
 
         A critically damped second-order tracker of the observer's position and velocity
@@ -337,7 +433,6 @@ class FPController:
         C1: it starts from the position reference at the P2F switch and, since it also
         follows the velocity, it has no lag on a ramp; sensor noise is filtered out.
         """
-        dt = self.dt
         w = 1.0 / self.p.track_time_constant_s
         self.x_ref += dt * self.v_ref
         self.v_ref += dt * (w * w * (x_hat - self.x_ref) + 2.0 * w * (v_hat - self.v_ref))

@@ -26,7 +26,37 @@ import numpy as np
 
 from .supervisor import Mode, Phase
 
-__all__ = ['SERIES_FIELDS', 'STATE_NAMES', 'compute_summary', 'phase_series', 'assemble_series']
+__all__ = ['SERIES_FIELDS', 'STATE_NAMES', 'compute_summary', 'phase_series', 'assemble_series',
+           'PAPER_BARS', 'PEAK_FORCE_RATIO', 'figure_failures']
+
+#: The paper's figures (Fallahinia et al., IV): (summary key, bound, unit scale, unit).
+PAPER_BARS = (('position_error_max_m', 0.59e-6, 1e6, 'um'),
+              ('force_error_max_n', 4.48e-3, 1e3, 'mN'),
+              ('contact_overshoot_pct', 7.9, 1.0, '%'))
+#: A completed cycle never pressed harder than this multiple of F_d (true force).
+PEAK_FORCE_RATIO = 1.1
+
+
+def figure_failures(summary: Mapping, f_d_n: float) -> list[str]:
+    """What keeps a run from counting as a completed cycle within the figures (empty: it
+    does): the outcome, the paper's bars, two switches, and the true peak force at most
+    ``PEAK_FORCE_RATIO`` F_d. A figure that is missing (NaN, None) fails.
+    """
+    out = []
+    if summary.get('outcome') != 'completed':
+        out.append(f'outcome: {summary.get("outcome")}')
+    for key, bound, scale, unit in PAPER_BARS:
+        value = summary.get(key)
+        if value is None or not np.isfinite(value) or value > bound:
+            shown = 'missing' if value is None or not np.isfinite(value) else \
+                f'{value * scale:.4g} {unit}'
+            out.append(f'{key} {shown} > {bound * scale:g} {unit}')
+    if summary.get('mode_switches') != 2:
+        out.append(f'mode_switches {summary.get("mode_switches")} != 2')
+    peak = summary.get('peak_force_n')
+    if peak is None or not np.isfinite(peak) or peak > PEAK_FORCE_RATIO * f_d_n:
+        out.append(f'peak true force {peak} N > {PEAK_FORCE_RATIO:g} F_d')
+    return out
 
 #: Channels of a run's time series, in ``series.npz`` and in the recorder.
 SERIES_FIELDS = (

@@ -286,18 +286,46 @@ class Stage:
             nx, nxd = x, xd
         self.x, self.xd = nx, nxd
 
-    def step(self, voltage: float) -> StageOutput:
-        """Apply ``voltage`` (clamped to the drive range) for one control period."""
+    def step(self, voltage: float, held_substeps: int = 0) -> StageOutput:
+        """Apply ``voltage`` (clamped to the drive range) for one control period.
+
+        With ``held_substeps`` = m > 0 the voltage that was applied before is held for the
+        first m physics sub-steps of the period and ``voltage`` for the rest: a command that
+        reaches a real-time stage inside a period takes effect when it arrives (to the
+        physics step), not at the next tick.
+        """
         p = self.p
         if not math.isfinite(voltage):
             raise ValueError(f'voltage must be finite, got {voltage!r}')
         v = min(max(voltage, p.v_min_v), p.v_max_v)
-        self.voltage = v
-        y = self.hyst.step(v)
-        self._period(p.stiffness_n_per_m * y)
+        m = min(max(int(held_substeps), 0), self.n_sub)
+        if m == 0 or m == self.n_sub:
+            if m == 0:
+                self.voltage = v
+            y = self.hyst.step(self.voltage)
+            self._period(p.stiffness_n_per_m * y)
+        else:
+            drive = p.stiffness_n_per_m * self.hyst.step(self.voltage)
+            self._substeps(drive, m)
+            self.voltage = v
+            self._substeps(p.stiffness_n_per_m * self.hyst.step(v), self.n_sub - m)
+        if m == self.n_sub:
+            self.voltage = v
         self.k += 1
         self.t = self.k * self.dt
         return self.measure()
+
+    def _substeps(self, drive: float, n: int) -> None:
+        """``n`` physics sub-steps with the drive force held (contact located per sub-step)."""
+        p = self.p
+        x, xd = self.x, self.xd
+        preload = p.object_stiffness_n_per_m * p.object_position_m
+        for _ in range(n):
+            if self._in_contact(x, xd):
+                x, xd = self._advance(x, xd, self._cont_sub, drive + preload)
+            else:
+                x, xd = self._advance(x, xd, self._free_sub, drive)
+        self.x, self.xd = x, xd
 
     def measure(self) -> StageOutput:
         """Sensor readings of the current state (consumes one noise sample per sensor)."""

@@ -106,6 +106,8 @@ _DOCS: dict[str, tuple[str, float | None, float | None]] = {
     'retract_speed_m_per_s': ('retraction speed (constant)', 0.0, 1e-2),
     'retract_accel_m_per_s2': ('retraction deceleration at the end', 0.0, 100.0),
     'final_settle_s': ('rest after the retraction before the cycle ends', 0.0, 60.0),
+    'loop_pause_timeout_s': ('abort if the real-time loop stays degraded this long while the '
+                             'approach is paused', 0.0, 600.0),
     # identification
     'frequency_hz': ('frequency of the decaying identification sinusoid', 0.0, 20.0),
     'cycles': ('number of sinusoid cycles', 2, 10000),

@@ -19,6 +19,7 @@ import yaml
 
 from .errors import ConfigError, IdentificationError
 from .hysteresis import load_weights, model_from_params, save_weights
+from .metrics import figure_failures
 from .simulation import load_config, open_loop_check, run_experiment, run_identification
 
 __all__ = ['main', 'build_parser']
@@ -148,7 +149,12 @@ def main(argv: list[str] | None = None) -> int:
             json.dump(_clean(summary), handle, indent=2)
         say(_table(summary))
         say(f'wrote {args.out}/summary.json and series.npz')
-        return 0 if summary.get('cycle_completed') else 3
+        failures = figure_failures(summary, cfg.task.desired_force_n)
+        if failures:
+            print('simulate: the cycle did not complete within the figures: '
+                  + '; '.join(failures), file=sys.stderr)
+            return 3
+        return 0
     except (ConfigError, IdentificationError, OSError) as exc:
         print(f'simulate: error: {exc}', file=sys.stderr)
         return 2
@@ -181,7 +187,8 @@ def _table(s: dict) -> str:
         ('voltage step elsewhere p99', s['voltage_step_elsewhere_p99_v'], 'V', ''),
         ('sim time / wall time', s['realtime_factor'], 'x', '>= 20'),
     ]
-    lines = [f'{"figure":34s} {"value":>10s} {"unit":4s}  paper bar']
+    lines = [f'outcome: {s.get("outcome", "unknown")}',
+             f'{"figure":34s} {"value":>10s} {"unit":4s}  paper bar']
     for name, value, unit, bar in rows:
         lines.append(f'{name:34s} {value:10.4g} {unit:4s}  {bar}')
     return '\n'.join(lines)

@@ -21,7 +21,7 @@ import numpy as np
 
 from .compensator import Compensator, CompensatorParams
 from .config import build_settings, check_range, load_params_files
-from .control import ControllerParams, FPController
+from .control import ControllerParams, drive_limit_sign, DriveState, FPController
 from .errors import ConfigError
 from .hysteresis import IdentificationResult, identify, ModifiedPI
 from .metrics import compute_summary, phase_series, SERIES_FIELDS
@@ -253,6 +253,8 @@ def run_experiment(cfg: SimConfig, model: ModifiedPI,
     mode = Mode.POSITION
     t_switch = x_switch = None
     started = False
+    drive = DriveState(applied=False)        # sample 0: no command applied yet
+    cp = cfg.compensator
     wall0 = time.perf_counter()
     k = 0
     report_every = max(1, int(0.25 / dt))
@@ -263,7 +265,7 @@ def run_experiment(cfg: SimConfig, model: ModifiedPI,
             started = True
         phase = task.step(t, mode, t_switch, x_switch) if started else Phase.IDLE
         out = ctrl.step(t, meas.position_m, meas.force_n, phase, task.position_segment,
-                        task.force_segment)
+                        task.force_segment, drive)
         if out.switched:
             t_switch, x_switch = t, meas.position_m
         mode = out.mode
@@ -276,6 +278,7 @@ def run_experiment(cfg: SimConfig, model: ModifiedPI,
         if phase is Phase.DONE:
             break
         meas = stage.step(v)
+        drive = DriveState(limit=drive_limit_sign(stage.voltage, cp.v_min_v, cp.v_max_v))
         if progress and k % report_every == 0:
             progress(t, n_max * dt)
     wall = time.perf_counter() - wall0
@@ -287,7 +290,8 @@ def run_experiment(cfg: SimConfig, model: ModifiedPI,
         'sim_time_s': k * dt, 'wall_time_s': wall,
         'realtime_factor': k * dt / wall if wall > 0 else float('inf'),
         'voltage_clamps': comp.clamp_count,
-        'cycle_completed': bool(task.cycles_done >= 1),
+        'outcome': task.outcome or 'aborted: the cycle did not finish',
+        'cycle_completed': task.outcome == 'completed',
         'phase_events': [[float(tt), name] for tt, name in task.events],
     })
     return series, summary

@@ -7,6 +7,13 @@ switch happens on the way) -> retraction (position control, constant velocity, b
 start) -> done. If no contact is found within ``approach_max_distance_m`` the cycle aborts
 and retracts.
 
+The real-time loop's health (:meth:`CellTask.on_loop`, from the stage's ``loop_status``)
+degrades the cycle as a careful operator would: a *degraded* loop stops the approach (the
+reference holds where it is; it goes on when the loop is healthy again, and aborts if that
+takes longer than ``loop_pause_timeout_s``), and in contact unloads at once from the present
+force reference (never a higher force) and retracts; a *failed* loop aborts. ``outcome`` is
+``completed`` or ``aborted: <reason>`` once the cycle is done.
+
 The sequencer reacts to mode changes (the controller's switches) and hands out reference
 *segments* (see :mod:`.trajectory`), each anchored at the time of the event that started it.
 """
@@ -42,6 +49,7 @@ class TaskParams:
     retract_speed_m_per_s: float = 50e-6
     retract_accel_m_per_s2: float = 2.5e-3
     final_settle_s: float = 0.2
+    loop_pause_timeout_s: float = 2.0
     f_p2f_n: float = 0.015
 
     def validate(self) -> None:
@@ -49,7 +57,7 @@ class TaskParams:
         for name in ('approach_speed_m_per_s', 'approach_accel_m_per_s2',
                      'approach_max_distance_m', 'loading_s', 'desired_force_n', 'hold_s',
                      'unloading_s', 'retract_speed_m_per_s', 'retract_accel_m_per_s2',
-                     'unload_timeout_s'):
+                     'unload_timeout_s', 'loop_pause_timeout_s'):
             check_range(name, getattr(self, name), 0.0, low_open=True)
         for name in ('start_delay_s', 'settle_s', 'contact_dwell_s', 'final_settle_s'):
             check_range(name, getattr(self, name), 0.0)
@@ -75,12 +83,16 @@ class CellTask:
         self._last_mode = Mode.POSITION
         self.events: list[tuple[float, str]] = []
         self._finish_at = 0.0
+        self.outcome: str | None = None
+        self._reason: str | None = None
+        self._paused_at: float | None = None
 
     def start(self, t: float, position_m: float) -> None:
         """Begin a cycle at time ``t`` from the measured position ``position_m``."""
         p = self.p
         self.start_m = position_m
         self._last_mode = Mode.POSITION
+        self.outcome = self._reason = self._paused_at = None
         self._enter(Phase.APPROACH, t)
         self.position_segment = Move(t + p.settle_s, position_m,
                                      position_m + p.approach_max_distance_m,
@@ -114,11 +126,18 @@ class CellTask:
         ph = self.phase
         if ph is Phase.APPROACH:
             if switched and mode is Mode.FORCE:
+                self._paused_at = None
                 self._enter(Phase.LOADING, t_ev)
                 self.force_segment = ForceProfile(t_ev, p.f_p2f_n, p.desired_force_n,
                                                   p.contact_dwell_s, p.loading_s)
+            elif self._paused_at is not None:
+                if t - self._paused_at > p.loop_pause_timeout_s:
+                    self._abort(t, self.position_segment.position_m,
+                                f'loop degraded for more than {p.loop_pause_timeout_s:g} s '
+                                'in the approach')
             elif t >= self.position_segment.t0_s + self.position_segment.duration_s:
-                self._abort(t, self.position_segment.end_m)
+                self._abort(t, self.position_segment.end_m,
+                            'no contact within approach_max_distance_m')
         elif ph is Phase.LOADING:
             if t >= self.force_segment.end_s:
                 self._enter(Phase.HOLD, self.force_segment.end_s)
@@ -127,23 +146,26 @@ class CellTask:
                 self.position_segment = RetractPlan(self.start_m, p.retract_speed_m_per_s,
                                                     p.retract_accel_m_per_s2)
             elif switched:
-                self._abort(t, position_at_change)
+                self._abort(t, position_at_change, 'left force control while loading')
         elif ph is Phase.HOLD:
             if t >= self.t_phase + p.hold_s:
                 self._enter(Phase.UNLOADING, self.t_phase + p.hold_s)
             elif switched:
-                self._abort(t, position_at_change)
+                self._abort(t, position_at_change, 'left force control in the hold')
         elif ph is Phase.UNLOADING:
             if switched and mode is Mode.POSITION:
                 self._enter(Phase.RETRACT, t_ev)
                 x = self.start_m if position_at_change is None else position_at_change
                 self._finish_at = t_ev + self._retract_time(x)
             elif t >= self.force_segment.end_s + p.unload_timeout_s:
-                self._abort(t, position_at_change)
+                self._abort(t, position_at_change, 'force did not fall below F_F2P within '
+                            'unload_timeout_s')
         elif ph is Phase.RETRACT or ph is Phase.ABORT:
             if t >= self._finish_at:
                 if ph is Phase.RETRACT:
                     self.cycles_done += 1
+                self.outcome = ('completed' if ph is Phase.RETRACT and self._reason is None
+                                else f'aborted: {self._reason or "unknown"}')
                 self._enter(Phase.DONE, t)
                 self.position_segment = HoldPosition(self.start_m)
         return self.phase
@@ -155,8 +177,36 @@ class CellTask:
                     p.retract_accel_m_per_s2, start_at_speed=True)
         return move.duration_s + p.final_settle_s
 
-    def _abort(self, t: float, position_m: float | None) -> None:
+    def on_loop(self, t: float, state: str, reason: str, position_m: float,
+                force_ref_n: float) -> None:
+        """The real-time loop's state changed (``closed``, ``degraded`` or ``failed``) at
+        ``t``; ``position_m`` is the present position reference, ``force_ref_n`` the force
+        reference (see the module docstring).
+        """
         p = self.p
+        ph = self.phase
+        if ph in (Phase.IDLE, Phase.DONE, Phase.ABORT):
+            return
+        if state == 'failed':
+            self._abort(t, position_m, f'real-time loop failed: {reason}')
+        elif state == 'degraded':
+            if ph is Phase.APPROACH and self._paused_at is None:
+                self._paused_at = t
+                self.position_segment = HoldPosition(position_m)
+            elif ph in (Phase.LOADING, Phase.HOLD):
+                self._reason = f'real-time loop degraded in contact ({reason}): unloaded early'
+                self._enter(Phase.UNLOADING, t)
+                self.force_segment = ForceProfile(t, min(force_ref_n, p.desired_force_n),
+                                                  p.unload_target_n, 0.0, p.unloading_s)
+        elif state == 'closed' and ph is Phase.APPROACH and self._paused_at is not None:
+            self._paused_at = None
+            end = self.start_m + p.approach_max_distance_m
+            self.position_segment = Move(t, position_m, end, p.approach_speed_m_per_s,
+                                         p.approach_accel_m_per_s2)
+
+    def _abort(self, t: float, position_m: float | None, reason: str) -> None:
+        p = self.p
+        self._reason = reason
         self._enter(Phase.ABORT, t)
         x = self.start_m + p.approach_max_distance_m if position_m is None else position_m
         self._finish_at = t + self._retract_time(x) + p.retract_speed_m_per_s / \

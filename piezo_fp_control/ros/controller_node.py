@@ -19,14 +19,14 @@ import math
 import time
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
-from geometry_msgs.msg import PointStamped, WrenchStamped
+from geometry_msgs.msg import PointStamped, Vector3Stamped, WrenchStamped
 from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Header
 from trajectory_msgs.msg import JointTrajectory
 
-from ..control import ControllerParams, FPController
+from ..control import ControllerParams, DriveState, FPController
 from ..supervisor import Phase
 from .common import (
     declare_extra,
@@ -54,6 +54,10 @@ class FpController(Node):
         self.input_timeout_s = declare_extra(
             self, 'input_timeout_s', 0.05, 'realtime: position/force older than this (wall) '
             'make the controller hold its last command [s]', 0.001, 60.0, read_only=False)
+        self.command_age_limit_s = declare_extra(
+            self, 'command_age_limit_s', 0.0035, 'a command applied by the stage older than '
+            'this (its sample to now) counts as not applied: the integrals freeze [s]',
+            0.0, 10.0, read_only=False)
         self.publish_state = declare_extra(self, 'publish_state', True,
                                            'publish controller_state each sample (cell_task '
                                            'and the record need it)')
@@ -67,6 +71,7 @@ class FpController(Node):
         self.realtime = self.get_parameter('clock_mode').value == 'realtime'
         self.create_subscription(PointStamped, 'position', self.on_position, qin)
         self.create_subscription(WrenchStamped, 'force', self.on_force, qin)
+        self.create_subscription(Vector3Stamped, 'voltage_applied', self.on_applied, qin)
         self.create_subscription(JointTrajectory, 'reference/position', self.on_pos_ref,
                                  LATCHED_QOS)
         self.create_subscription(JointTrajectory, 'reference/force', self.on_force_ref,
@@ -77,6 +82,8 @@ class FpController(Node):
         self.phase = Phase.IDLE
         self._pos: dict[int, float] = {}
         self._force: dict[int, float] = {}
+        self._applied: dict[int, DriveState] = {}
+        self._drive = DriveState(applied=False)
         self._started = False
         self._last_ns = None
         self._last_wall = time.monotonic()
@@ -114,6 +121,18 @@ class FpController(Node):
         self._force[ns] = f
         self._try_step(ns, msg.header.stamp)
 
+    def on_applied(self, msg: Vector3Stamped) -> None:
+        """What the stage applied over the period before this sample (anti-windup)."""
+        v = msg.vector
+        if not (math.isfinite(v.x) and math.isfinite(v.y) and math.isfinite(v.z)):
+            self._drop('voltage_applied', v.x)
+            return
+        ns = stamp_ns(msg.header.stamp)
+        age = ns * 1e-9 - v.y
+        applied = v.y >= 0.0 and age <= self.command_age_limit_s + 1e-9
+        self._applied[ns] = DriveState(limit=int(round(v.z)), applied=applied)
+        self._try_step(ns, msg.header.stamp)
+
     def _drop(self, what: str, value: float) -> None:
         self.counts['dropped_non_finite'] += 1
         self.get_logger().error(f'dropped a non-finite {what} sample ({value})',
@@ -146,8 +165,12 @@ class FpController(Node):
     def _try_step(self, ns: int, stamp) -> None:
         if ns not in self._pos or ns not in self._force:
             return
+        if ns in self._applied:
+            self._drive = self._applied.pop(ns)
+        elif not self.realtime:
+            return                                   # lockstep: wait for it (deterministic)
         x, f = self._pos.pop(ns), self._force.pop(ns)
-        for store in (self._pos, self._force):       # forget anything older
+        for store in (self._pos, self._force, self._applied):   # forget anything older
             for key in [k for k in store if k < ns]:
                 del store[key]
         if ns == self._last_ns:                      # the stage re-sent a sample
@@ -159,7 +182,8 @@ class FpController(Node):
             self.ctrl.reset(x)
             self._started = True
         t = sample_time(stamp, self.ctrl.dt)
-        out = self.ctrl.step(t, x, f, self.phase, self.position_segment, self.force_segment)
+        out = self.ctrl.step(t, x, f, self.phase, self.position_segment, self.force_segment,
+                             self._drive)
         self._effort.header.stamp = stamp
         self._effort.wrench.force.x = out.effort_n
         self.pub_effort.publish(self._effort)

@@ -60,6 +60,10 @@ class RunMonitor(Node):
         phase_qos = QoSProfile(depth=20, durability=DurabilityPolicy.TRANSIENT_LOCAL,
                                reliability=ReliabilityPolicy.RELIABLE)
         self.create_subscription(Header, 'phase', self.on_phase, phase_qos)
+        self.create_subscription(Header, 'outcome', self.on_outcome, phase_qos)
+        self.create_subscription(Header, 'loop_status', self.on_loop_status, phase_qos)
+        self.outcome = None
+        self.loop_events: list[list] = []
         self.create_timer(0.2, self.check)
 
     def _put(self, key: str, msg, value) -> None:
@@ -83,6 +87,26 @@ class RunMonitor(Node):
             self.t_done = stamp_ns(msg.stamp)
             self._t_done_seen = time.monotonic()
 
+    def on_outcome(self, msg: Header) -> None:
+        """The sequencer's outcome of the cycle."""
+        self.outcome = msg.frame_id
+
+    def on_loop_status(self, msg: Header) -> None:
+        """The stage's loop states (kept in the summary)."""
+        self.loop_events.append([from_stamp(msg.stamp), msg.frame_id])
+        if msg.frame_id.startswith('refused') and self.t_done is None:
+            self.get_logger().error(f'the stage refused the run: {msg.frame_id}')
+            self.outcome = f'aborted: {msg.frame_id}'
+            self.write_refused()
+
+    def write_refused(self) -> None:
+        """The run never started: a summary that says so."""
+        os.makedirs(self.out, exist_ok=True)
+        with open(os.path.join(self.out, 'summary.json'), 'w', encoding='utf-8') as handle:
+            json.dump({'outcome': self.outcome, 'cycle_completed': False,
+                       'loop_events': self.loop_events}, handle, indent=2)
+        self.done = True
+
     def check(self) -> None:
         """Finish once every stream has reached the DONE sample."""
         if time.monotonic() - self.t0 > self.timeout_s:
@@ -90,6 +114,8 @@ class RunMonitor(Node):
             self.exit_code, self.done = 1, True
             return
         if self.t_done is None:
+            return
+        if self.outcome is None and time.monotonic() - self._t_done_seen < 5.0:
             return
         if not all(self.t_done in d for d in self.data.values()):
             if time.monotonic() - self._t_done_seen < 5.0:
@@ -111,7 +137,9 @@ class RunMonitor(Node):
         summary.update(sim_time_s=float(series['t_s'].size / self.rate), wall_time_s=wall,
                        realtime_factor=float(series['t_s'].size / self.rate / wall),
                        phase_events=[[t, n] for t, n in self.events],
-                       cycle_completed=any(n == 'RETRACT' for _, n in self.events),
+                       outcome=self.outcome or 'aborted: no outcome from cell_task',
+                       cycle_completed=self.outcome == 'completed',
+                       loop_events=self.loop_events,
                        samples_incomplete=self.incomplete)
         os.makedirs(self.out, exist_ok=True)
         np.savez(os.path.join(self.out, 'series.npz'), **series)

@@ -2,20 +2,29 @@
 
 Clock modes (parameter ``clock_mode``, read-only):
 
-* ``lockstep`` (default): the node publishes sample k (``/clock`` first, then ``position``,
-  ``force`` and ``ground_truth/joint_states``, all stamped t_k) and advances to k+1 only when a
-  ``voltage`` stamped t_k arrives. Every other node runs on ``/clock`` (``use_sim_time``). The
-  run is deterministic. Until the loop answers, the current sample is re-sent every
-  ``lockstep_retry_s`` (wall); once it runs, a sample left unanswered for
-  ``command_timeout_s`` (wall) is stepped with ``safe_voltage_v``.
-* ``realtime``: a wall-clock timer at the control rate steps the stage with the last voltage
-  (zero-order hold). A command that has not answered the previous sample by the next tick is
-  counted late; after ``command_timeout_s`` without any command the stage applies
-  ``safe_voltage_v``.
+* ``lockstep`` (default, for tests): the node publishes sample k (``/clock`` first, then
+  ``voltage_applied``, ``position``, ``force`` and ``ground_truth/joint_states``, all stamped
+  t_k) and advances to k+1 only when a ``voltage`` stamped t_k arrives. Every other node runs
+  on ``/clock`` (``use_sim_time``). The run is deterministic. Until the loop answers, the
+  current sample is re-sent every ``lockstep_retry_s`` (wall); once it runs, a sample left
+  unanswered for ``command_timeout_s`` (wall) is stepped with ``safe_voltage_v`` (counted,
+  logged).
+* ``realtime`` (what a real stage runs): a wall-clock timer at the control rate integrates the
+  period that ended and publishes the next sample; sample time follows the wall clock (a late
+  tick integrates every period it missed, so a stalled host shows up as a longer period).
+  A command is applied when it arrives, to the physics step, and held until the next one,
+  whichever sample it answered (zero-order hold; see :mod:`piezo_fp_control.realtime`: the
+  handshake that must close the loop before anything but the home voltage is driven, the
+  loop-health watch, the fallback ramp to ``safe_voltage_v`` when the loop fails).
 
-The safe voltage defaults to the home voltage (10 V): the tip is then ~50 um off the object.
-NaN or infinite voltages are dropped, counted and logged. ``~/tare_force`` (std_srvs/Trigger)
-zeroes the force sensor while out of contact.
+``voltage_applied`` (geometry_msgs/Vector3Stamped, stamped with the sample that follows the
+period): ``vector.x`` = the voltage applied at the end of the period [V], ``vector.y`` = the
+stamp of the sample that command answered [s] (-1: none, the stage's own home or fallback
+voltage), ``vector.z`` = +1/-1 when it is at the upper/lower drive limit, else 0. Its age is
+``header.stamp - vector.y``. ``loop_status`` (std_msgs/Header, latched): ``frame_id`` =
+``arming``, ``closed``, ``degraded: <why>``, ``failed: <why>`` or ``refused: <why>``,
+stamped when it was entered. NaN or infinite voltages are dropped, counted and logged.
+``~/tare_force`` (std_srvs/Trigger) zeroes the force sensor while out of contact.
 """
 
 from __future__ import annotations
@@ -30,12 +39,18 @@ from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
 from rosgraph_msgs.msg import Clock as ClockMsg
 from sensor_msgs.msg import JointState
+from std_msgs.msg import Header
 from std_srvs.srv import Trigger
 
+from ..control import drive_limit_sign
+from ..errors import ConfigError
 from ..plant import Stage, StageParams
+from ..realtime import LoopState, RealtimeLoop, RealtimeParams
 from .common import (
     declare_extra,
     DIAG_QOS,
+    LATCHED_QOS,
+    NodeExit,
     REALTIME_QOS,
     run_nodes,
     SAMPLE_QOS,
@@ -61,19 +76,22 @@ class NanocubeSim(Node):
         self.tare_on_start = declare_extra(self, 'tare_on_start', True,
                                            'tare the force sensor before the first sample')
         self.command_timeout_s = declare_extra(
-            self, 'command_timeout_s', 2.0, 'no voltage for this long (wall): apply '
-            'safe_voltage_v [s]', 0.001, 3600.0, read_only=False)
+            self, 'command_timeout_s', 2.0, 'no voltage for this long (wall): lockstep steps '
+            'with safe_voltage_v, realtime fails the loop and ramps to it [s]', 0.002, 3600.0,
+            read_only=False)
         self.safe_voltage_v = declare_extra(
-            self, 'safe_voltage_v', 10.0, 'voltage applied after a command timeout [V]',
-            -1000.0, 1000.0, read_only=False)
+            self, 'safe_voltage_v', 10.0, 'voltage the stage ramps to when the loop fails '
+            '(at most the home voltage: away from the object) [V]', -1000.0, 1000.0,
+            read_only=False)
         self.retry_s = declare_extra(self, 'lockstep_retry_s', 0.5,
                                      're-send an unanswered sample before the loop runs [s]',
                                      0.01, 60.0)
         self.min_subscribers = declare_extra(
-            self, 'lockstep_min_subscribers', 1, 'lockstep: start only when this many '
+            self, 'lockstep_min_subscribers', 1, 'start only when this many '
             'subscribers (controller, recorder, monitor ...) are matched on position', 1, 1000)
         self.wait_nodes = declare_extra(
-            self, 'lockstep_wait_nodes', [''], 'lockstep: start only when these nodes are up '
+            self, 'lockstep_wait_nodes', [''], 'start (lockstep: the loop; realtime: the '
+            'handshake, home voltage until then) only when these nodes are up '
             '(and lockstep_grace_s later, so that their subscriptions are matched)')
         self.wait_nodes = [n for n in self.wait_nodes if n]
         self.grace_s = declare_extra(self, 'lockstep_grace_s', 0.5, 'see lockstep_wait_nodes [s]',
@@ -88,6 +106,9 @@ class NanocubeSim(Node):
                                         on_change=self._on_settings)
         self.stage = Stage(self.settings.value)
         self.dt = self.stage.dt
+        self.rt_params = self._declare_realtime()
+        self.loop = RealtimeLoop(self.rt_params, self.stage.n_sub)
+        self.add_on_set_parameters_callback(self._on_set_realtime)
         self.meas = self.stage.begin(tare=self.tare_on_start)
 
         self.pub_pos = self.create_publisher(PointStamped, 'position', SAMPLE_QOS)
@@ -95,7 +116,14 @@ class NanocubeSim(Node):
         self.pub_truth = self.create_publisher(JointState, 'ground_truth/joint_states',
                                                SAMPLE_QOS)
         self.pub_diag = self.create_publisher(DiagnosticArray, '/diagnostics', DIAG_QOS)
+        self.pub_applied = self.create_publisher(Vector3Stamped, 'voltage_applied', SAMPLE_QOS)
+        self.pub_loop = self.create_publisher(Header, 'loop_status', LATCHED_QOS)
+        self._loop_published = None
+        self._applied_msg = Vector3Stamped()
+        self._applied_answered = -1.0       # lockstep: the stamp the applied voltage answered
         self.lockstep = self.clock_mode == 'lockstep'
+        self.exit_code = 0
+        self.done = False
         self.pub_clock = (self.create_publisher(ClockMsg, '/clock', SAMPLE_QOS)
                           if self.lockstep else None)
         self.create_subscription(Vector3Stamped, 'voltage', self.on_voltage,
@@ -106,8 +134,9 @@ class NanocubeSim(Node):
         self._msg_force = WrenchStamped()
         self._msg_truth = JointState(name=['x', 'hysteresis'])
         self._msg_clock = ClockMsg()
-        self.counts = {'samples': 0, 'late_commands': 0, 'dropped_non_finite': 0,
-                       'command_timeouts': 0, 'stale_commands': 0}
+        self.counts = {'samples': 0, 'dropped_non_finite': 0, 'command_timeouts': 0,
+                       'stale_commands': 0, 'overruns': 0, 'periods_caught_up': 0}
+        self._wall0 = None
         self._lat = np.zeros(20000)          # ring buffer of command latencies [s]
         self._lat_n = 0
         self._sent_at: dict[int, float] = {}  # publish wall time of the last few samples
@@ -129,14 +158,99 @@ class NanocubeSim(Node):
     def _on_settings(self, params: StageParams) -> None:
         self.stage.p = params
 
+    def _declare_realtime(self) -> RealtimeParams:
+        d = RealtimeParams()
+        values = dict(
+            latency_budget_s=declare_extra(
+                self, 'latency_budget_s', 0.9 * self.dt, 'realtime: a round trip (sample out, '
+                'its command in) within this closes the handshake [s]', 1e-6, 1.0),
+            handshake_round_trips=declare_extra(
+                self, 'handshake_round_trips', d.handshake_round_trips, 'realtime: '
+                'consecutive round trips within the budget that close the loop', 1, 100000),
+            handshake_timeout_s=declare_extra(
+                self, 'handshake_timeout_s', d.handshake_timeout_s, 'realtime: refuse the '
+                'run if the loop has not closed this long after the first sample [s]',
+                0.01, 3600.0),
+            window=declare_extra(
+                self, 'health_window_samples', d.window, 'realtime: samples in the sliding '
+                'window of the loop-health watch', 10, 1000000),
+            degraded_fraction=declare_extra(
+                self, 'degraded_fraction', d.degraded_fraction, 'realtime: late or missed '
+                'fraction of the window above which the loop is degraded', 0.001, 1.0,
+                read_only=False),
+            failed_fraction=declare_extra(
+                self, 'failed_fraction', d.failed_fraction, 'realtime: late or missed fraction '
+                'above which the loop has failed (the stage ramps to safe_voltage_v)',
+                0.001, 1.0, read_only=False),
+            degraded_gap_s=declare_extra(
+                self, 'degraded_gap_s', d.degraded_gap_s, 'realtime: no command for this long '
+                'degrades the loop [s]', 1e-4, 3600.0, read_only=False),
+            fallback_slew_v_per_s=declare_extra(
+                self, 'fallback_slew_v_per_s', d.fallback_slew_v_per_s, 'realtime: rate of '
+                'the ramp to safe_voltage_v when the loop fails [V/s]', 0.1, 10000.0,
+                read_only=False),
+        )
+        try:
+            return self._realtime_params(values, self.command_timeout_s, self.safe_voltage_v)
+        except ConfigError as exc:
+            raise NodeExit(2, f'nanocube_sim: bad parameter {exc}') from None
+
+    def _realtime_params(self, values: dict, timeout_s: float, safe_v: float
+                         ) -> RealtimeParams:
+        sp = self.settings.value
+        rp = RealtimeParams(control_rate_hz=sp.control_rate_hz, home_voltage_v=sp.v_home_v,
+                            v_min_v=sp.v_min_v, v_max_v=sp.v_max_v,
+                            command_timeout_s=timeout_s, safe_voltage_v=safe_v, **values)
+        rp.validate()
+        return rp
+
+    _RT_NAMES = {'degraded_fraction': 'degraded_fraction', 'failed_fraction': 'failed_fraction',
+                 'degraded_gap_s': 'degraded_gap_s',
+                 'fallback_slew_v_per_s': 'fallback_slew_v_per_s'}
+
+    def _on_set_realtime(self, params):
+        """Live changes of the loop's thresholds: validated as a whole, then swapped in."""
+        from rcl_interfaces.msg import SetParametersResult
+        names = {p.name: p.value for p in params}
+        if not ({'command_timeout_s', 'safe_voltage_v'} | set(self._RT_NAMES)) & set(names):
+            return SetParametersResult(successful=True)
+        rp = self.rt_params
+        values = {f: names.get(n, getattr(rp, f)) for n, f in self._RT_NAMES.items()}
+        values.update(latency_budget_s=rp.latency_budget_s,
+                      handshake_round_trips=rp.handshake_round_trips,
+                      handshake_timeout_s=rp.handshake_timeout_s, window=rp.window)
+        try:
+            new = self._realtime_params(values, names.get('command_timeout_s',
+                                                          self.command_timeout_s),
+                                        names.get('safe_voltage_v', self.safe_voltage_v))
+        except (ConfigError, TypeError) as exc:
+            return SetParametersResult(successful=False, reason=str(exc))
+        self.rt_params = self.loop.p = new
+        self.command_timeout_s = new.command_timeout_s
+        self.safe_voltage_v = new.safe_voltage_v
+        return SetParametersResult(successful=True)
+
     # -- publishing -----------------------------------------------------------------------------
     def publish_sample(self) -> None:
-        """Publish the current sample (clock first in lockstep)."""
+        """Publish the current sample (clock first in lockstep), with what was applied over
+        the period that led to it.
+        """
         stamp = to_stamp(self.stage.t)
         m = self.meas
         if self.pub_clock is not None:
             self._msg_clock.clock = stamp
             self.pub_clock.publish(self._msg_clock)
+        am = self._applied_msg
+        am.header.stamp = stamp
+        if self.lockstep:
+            am.vector.x = self.stage.voltage
+            am.vector.y = self._applied_answered
+        else:
+            am.vector.x = self.loop.voltage
+            am.vector.y = -1.0 if self.loop.answered is None else self.loop.answered
+        sp = self.stage.p
+        am.vector.z = float(drive_limit_sign(am.vector.x, sp.v_min_v, sp.v_max_v))
+        self.pub_applied.publish(am)
         self._msg_pos.header.stamp = stamp
         self._msg_pos.point.x = m.position_m
         self.pub_pos.publish(self._msg_pos)
@@ -157,11 +271,32 @@ class NanocubeSim(Node):
         sent[self._current_ns] = self._sent_wall
         if len(sent) > 8:
             del sent[min(sent)]
+        if not self.lockstep:
+            self.loop.sample_published(self.stage.t, self._sent_wall)
 
-    def _advance(self, voltage: float) -> None:
+    def _publish_loop_status(self) -> None:
+        """``loop_status`` when the loop's state changes (latched)."""
+        state = self.loop.state if not self.lockstep else (
+            LoopState.CLOSED if self._running else LoopState.ARMING)
+        text = state.value + (f': {self.loop.reason}' if self.loop.reason and state in (
+            LoopState.DEGRADED, LoopState.FAILED, LoopState.REFUSED) else '')
+        if text == self._loop_published:
+            return
+        self._loop_published = text
+        self.pub_loop.publish(Header(stamp=to_stamp(self.stage.t), frame_id=text))
+        log = self.get_logger()
+        if state in (LoopState.FAILED, LoopState.REFUSED):
+            log.error(f'loop {text} (overruns {self.counts["overruns"]}, periods caught up '
+                      f'{self.counts["periods_caught_up"]})')
+        elif state is LoopState.DEGRADED:
+            log.warning(f'loop {text}')
+        else:
+            log.info(f'loop {text} at t = {self.stage.t:.3f} s')
+
+    def _advance(self, voltage: float, held_substeps: int = 0) -> None:
         if self.max_samples and self.counts['samples'] >= self.max_samples:
             return
-        self.meas = self.stage.step(voltage)
+        self.meas = self.stage.step(voltage, held_substeps)
         self.counts['samples'] += 1
 
     # -- lockstep -------------------------------------------------------------------------------
@@ -180,6 +315,7 @@ class NanocubeSim(Node):
                 f'no voltage for sample t={self.stage.t:.3f} s within '
                 f'{self.command_timeout_s:g} s: applying the safe voltage '
                 f'{self.safe_voltage_v:g} V', throttle_duration_sec=5.0)
+            self._applied_answered = -1.0
             self._advance(self.safe_voltage_v)
             self.publish_sample()
 
@@ -199,21 +335,33 @@ class NanocubeSim(Node):
 
     # -- realtime -------------------------------------------------------------------------------
     def on_realtime_tick(self) -> None:
-        """Zero-order hold: step with the last voltage, publish the new sample."""
+        """Integrate every period that ended since the last tick (zero-order hold of what
+        the loop applied), publish the newest sample, watch the loop's health.
+        """
         if not self.context.ok():
             return
-        if not self._answered and self.counts['samples'] > 0:
-            self.counts['late_commands'] += 1
-        voltage = self._voltage
-        if time.monotonic() - self._last_command_wall > self.command_timeout_s:
-            if voltage != self.safe_voltage_v:
-                self.counts['command_timeouts'] += 1
-                self.get_logger().warning(f'no voltage for {self.command_timeout_s:g} s: '
-                                          f'applying the safe voltage {self.safe_voltage_v:g} V',
-                                          throttle_duration_sec=5.0)
-            voltage = self._voltage = self.safe_voltage_v
-        self._advance(voltage)
+        now = time.monotonic()
+        if self._wall0 is None:
+            if not self._peers_ready(now):
+                return
+            self._wall0 = now
+            self.publish_sample()
+            self._publish_loop_status()
+            return
+        due = int((now - self._wall0) / self.dt) - self.stage.k
+        if due <= 0:
+            return
+        if due > 1:
+            self.counts['overruns'] += 1
+            self.counts['periods_caught_up'] += due - 1
+        for i in range(min(due, 10000)):
+            applied = self.loop.tick(now, self.stage.t + self.dt)
+            self._advance(applied.voltage_v, applied.held_substeps if i == 0 else 0)
         self.publish_sample()
+        self._publish_loop_status()
+        if self.loop.state is LoopState.REFUSED and not self.done:
+            self.get_logger().error(f'run refused: {self.loop.reason}')
+            self.exit_code, self.done = 3, True
 
     # -- commands -------------------------------------------------------------------------------
     def on_voltage(self, msg: Vector3Stamped) -> None:
@@ -230,18 +378,27 @@ class NanocubeSim(Node):
         if sent is not None:                     # late answers count in the latency too
             self._lat[self._lat_n % self._lat.size] = now - sent
             self._lat_n += 1
+        if not self.lockstep:
+            if self._wall0 is None:
+                return
+            result = self.loop.command(v, ns * 1e-9, now)
+            if result == 'stale':
+                self.counts['stale_commands'] += 1
+            self._answered = True
+            return
         if self._answered or ns != self._current_ns:
             self.counts['stale_commands'] += 1
             return
         self._answered = True
         self._last_command_wall = now
-        if self.lockstep:
-            self._running = True
-            self._advance(v)
-            if not (self.max_samples and self.counts['samples'] >= self.max_samples):
-                self.publish_sample()
-        else:
-            self._voltage = v
+        first = not self._running
+        self._running = True
+        if first:
+            self._publish_loop_status()
+        self._applied_answered = self.stage.t
+        self._advance(v)
+        if not (self.max_samples and self.counts['samples'] >= self.max_samples):
+            self.publish_sample()
 
     def on_tare(self, request, response):
         """std_srvs/Trigger: zero the force sensor (refused in contact)."""
@@ -256,14 +413,30 @@ class NanocubeSim(Node):
         return response
 
     def publish_diagnostics(self) -> None:
-        """Counts, and in realtime the command latency."""
-        status = DiagnosticStatus(name='nanocube_sim: loop', hardware_id='nanocube_sim')
-        late = self.counts['late_commands'] + self.counts['command_timeouts']
-        status.level = DiagnosticStatus.WARN if late else DiagnosticStatus.OK
-        status.message = f'{self.clock_mode}: {self.counts["samples"]} samples, {late} late'
+        """Counts; in realtime the loop's state and its health over the sliding window."""
+        status = DiagnosticStatus(name=f'{self.get_fully_qualified_name()}: loop',
+                                  hardware_id='nanocube_sim')
         values = dict(self.counts)
         values['sim_time_s'] = f'{self.stage.t:.3f}'
         values['force_offset_n'] = f'{self.stage.force_offset_n:.6f}'
+        if self.lockstep:
+            late = self.counts['command_timeouts']
+            status.level = DiagnosticStatus.WARN if late else DiagnosticStatus.OK
+            status.message = f'lockstep: {self.counts["samples"]} samples, {late} timeouts'
+        else:
+            health = self.loop.health()
+            values.update({f'loop_{k}': v for k, v in self.loop.counts.items()})
+            values['late_commands'] = self.loop.counts['late']
+            values.update(health)
+            state = self.loop.state
+            status.level = {LoopState.CLOSED: DiagnosticStatus.OK,
+                            LoopState.ARMING: DiagnosticStatus.OK,
+                            LoopState.DEGRADED: DiagnosticStatus.WARN}.get(
+                                state, DiagnosticStatus.ERROR)
+            status.message = (f'realtime loop {state.value}: '
+                              f'{health["late_fraction"] * 100:.1f} % late over the last '
+                              f'{health["window_samples"]} samples'
+                              + (f' ({self.loop.reason})' if self.loop.reason else ''))
         n = min(self._lat_n, self._lat.size)
         if n:
             i50, i99 = n // 2, int(0.99 * (n - 1))

@@ -7,6 +7,12 @@ reference *segment* on ``reference/position`` / ``reference/force`` only when a 
 ``start_delay_s`` after launch (``autostart``) or on the ``~/start`` service
 (std_srvs/Trigger); ``cycles`` cycles run back to back. Before each approach the force sensor
 is tared through ``<stage>/tare_force``.
+
+The stage's ``loop_status`` (latched) gates and shapes the cycle: the first cycle starts
+``start_delay_s`` after the loop closed (in real time, after the handshake; in lockstep at
+once), a degraded or failed loop degrades or aborts the cycle (:meth:`CellTask.on_loop`).
+When a cycle ends, ``outcome`` (std_msgs/Header, latched) carries ``completed`` or
+``aborted: <reason>`` in ``frame_id``, stamped with the end of the cycle.
 """
 
 from __future__ import annotations
@@ -47,6 +53,12 @@ class CellTaskNode(Node):
         self.pub_force = self.create_publisher(JointTrajectory, 'reference/force',
                                                LATCHED_QOS)
         self.pub_phase = self.create_publisher(Header, 'phase', LATCHED_QOS)
+        self.pub_outcome = self.create_publisher(Header, 'outcome', LATCHED_QOS)
+        self.create_subscription(Header, 'loop_status', self.on_loop_status, LATCHED_QOS)
+        self.loop_closed_at = None
+        self._loop_event = None
+        self._x_ref = None
+        self._f_ref = 0.0
         self.create_subscription(JointState, 'controller_state', self.on_state, SAMPLE_QOS)
         self.create_service(Trigger, '~/start', self.on_start)
         self.tare = self.create_client(Trigger, tare) if tare else None
@@ -80,12 +92,19 @@ class CellTaskNode(Node):
         if len(values) != len(STATE_NAMES):
             return
         t = sample_time(msg.header.stamp, self.dt)
+        self._x_ref, self._f_ref = values[_I['x_ref']], values[_I['f_ref']]
+        if self.loop_closed_at is None:
+            return                                 # nothing starts before the loop closed
         if self.home is None:
             self.home = values[_I['x_ref']]
         mode = Mode(int(values[_I['mode']]))
         if values[_I['switched']]:
             self.t_switch, self.x_switch = t, values[_I['x_meas']]
         self.mode = mode
+        if self._loop_event is not None:
+            state, reason = self._loop_event
+            self._loop_event = None
+            self.task.on_loop(t, state, reason, self._x_ref, self._f_ref)
         if self.want_start and t >= self.t_ready - 1e-9:
             self.want_start = False
             self._tare()
@@ -95,12 +114,36 @@ class CellTaskNode(Node):
             before = self.task.phase
             phase = self.task.step(t, mode, self.t_switch, self.x_switch)
             if phase is Phase.DONE and before is not Phase.DONE:
+                self.pub_outcome.publish(Header(stamp=to_stamp(t),
+                                                frame_id=self.task.outcome or ''))
+                log = self.get_logger()
+                (log.info if self.task.outcome == 'completed' else log.error)(
+                    f'cycle {self.started}: {self.task.outcome}')
+                if self.task.outcome != 'completed':
+                    self.cycles = self.started          # no further cycle after an abort
                 if self.started < self.cycles:
                     self.want_start = True
                     self.t_ready = t + self.task.p.start_delay_s
                 else:
                     self.get_logger().info(f'{self.started} cycle(s) done')
         self._publish_changes(t)
+
+    def on_loop_status(self, msg: Header) -> None:
+        """The stage's loop: closed (start), degraded or failed (handled at the next
+        sample, where the present references are known).
+        """
+        state, _, reason = msg.frame_id.partition(':')
+        state, reason = state.strip(), reason.strip()
+        t = sample_time(msg.stamp, self.dt)
+        if state == 'closed' and self.loop_closed_at is None:
+            self.loop_closed_at = t
+            self.t_ready = t + self.settings.value.start_delay_s if self.autostart \
+                else self.t_ready
+            self.get_logger().info(f'loop closed at t = {t:.3f} s')
+        if state in ('degraded', 'failed', 'closed') and self.loop_closed_at is not None:
+            self._loop_event = (state, reason)
+        elif state == 'refused':
+            self.get_logger().error(f'the stage refused the run: {reason}')
 
     def _tare(self) -> None:
         if self.tare is None:

@@ -1,0 +1,315 @@
+"""The real-time side of the stage: zero-order hold, the readiness handshake, loop health.
+
+Pure code (no rclpy): the ``nanocube_sim`` node drives it from its wall-clock timer and its
+command subscription, and a hardware driver written later reuses it unchanged.
+
+Timing, as a real DAQ-driven stage has it. The stage samples at ``t_k = k T`` and publishes
+the measurements; a command (a voltage that answers sample j) is applied **when it arrives**
+and held until the next one (zero-order hold), whichever sample it answered, as long as it is
+newer than the command applied last (an older one arrives out of order and is dropped).
+What was applied is reported back: the voltage, the sample it answered and its age, so the
+controller knows whether its commands reach the stage (anti-windup).
+
+Handshake. Until the loop is *closed*, the stage drives the home voltage only: it publishes
+its samples, and the commands that answer them are timed but not applied. The loop closes
+when the last ``handshake_round_trips`` samples were answered within the latency budget and,
+over the last ``min(window, 200)`` samples, at most half of ``degraded_fraction`` were late:
+a loop that could not keep its rate while idle is not trusted with the stage. If that has
+not happened ``handshake_timeout_s`` after the first sample, the run is refused.
+
+Health, over a sliding window of ``window`` samples: the fraction of samples answered late
+(after the next tick: the command was held for more than a period), the fraction never
+answered (missed: the controller skipped it), and the latency percentiles.
+
+* ``degraded`` when late + missed exceed ``degraded_fraction`` of the window (or when no
+  command arrived for ``degraded_gap_s``): the sequencer stops the motion in free space and
+  unloads in contact;
+* ``failed`` when they exceed ``failed_fraction``, or when no command arrived for
+  ``command_timeout_s``: the stage stops obeying the loop and ramps to the safe voltage at
+  ``fallback_slew_v_per_s`` (away from the object), and the cycle is aborted.
+
+A loop that recovers goes back from ``degraded`` to ``closed`` after a full window below
+``degraded_fraction``; ``failed`` and ``refused`` are final.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import enum
+import math
+
+import numpy as np
+
+from .config import check_range
+from .errors import ConfigError
+
+__all__ = ['LoopState', 'RealtimeParams', 'RealtimeLoop', 'Applied']
+
+
+class LoopState(enum.Enum):
+    """Where the real-time loop stands."""
+
+    ARMING = 'arming'
+    CLOSED = 'closed'
+    DEGRADED = 'degraded'
+    FAILED = 'failed'
+    REFUSED = 'refused'
+
+
+@dataclasses.dataclass(frozen=True)
+class RealtimeParams:
+    """Thresholds of the handshake and of the loop-health watch (SI units)."""
+
+    control_rate_hz: float = 1000.0
+    latency_budget_s: float = 0.0009
+    handshake_round_trips: int = 10
+    handshake_timeout_s: float = 10.0
+    window: int = 500
+    degraded_fraction: float = 0.25
+    failed_fraction: float = 0.6
+    degraded_gap_s: float = 0.02
+    command_timeout_s: float = 0.2
+    home_voltage_v: float = 10.0
+    safe_voltage_v: float = 10.0
+    fallback_slew_v_per_s: float = 50.0
+    v_min_v: float = -20.0
+    v_max_v: float = 120.0
+
+    def validate(self) -> None:
+        """Raise :class:`ConfigError` naming the first field out of range."""
+        dt = 1.0 / self.control_rate_hz
+        check_range('control_rate_hz', self.control_rate_hz, 0.0, low_open=True)
+        check_range('latency_budget_s', self.latency_budget_s, 0.0, dt, low_open=True)
+        if not 1 <= self.handshake_round_trips <= 100000:
+            raise ConfigError('handshake_round_trips', 'must be in [1, 100000]')
+        check_range('handshake_timeout_s', self.handshake_timeout_s, 0.0, low_open=True)
+        if not 10 <= self.window <= 1000000:
+            raise ConfigError('window', 'must be in [10, 1000000] samples')
+        check_range('degraded_fraction', self.degraded_fraction, 0.0, 1.0, low_open=True)
+        check_range('failed_fraction', self.failed_fraction, self.degraded_fraction, 1.0)
+        check_range('degraded_gap_s', self.degraded_gap_s, 2 * dt, self.command_timeout_s)
+        check_range('command_timeout_s', self.command_timeout_s, 2 * dt)
+        check_range('home_voltage_v', self.home_voltage_v, self.v_min_v, self.v_max_v)
+        check_range('safe_voltage_v', self.safe_voltage_v, self.v_min_v, self.home_voltage_v)
+        check_range('fallback_slew_v_per_s', self.fallback_slew_v_per_s, 0.0, low_open=True)
+
+
+@dataclasses.dataclass(frozen=True, slots=True)
+class Applied:
+    """What the stage applies over the period that starts at ``t_s``: the voltage it ended
+    the period with, the stamp of the sample that command answered (None: the stage's own
+    voltage, home or fallback) and how many physics sub-steps the previous voltage was still
+    held at the start of the period.
+    """
+
+    voltage_v: float
+    answered_s: float | None
+    held_substeps: int
+    t_s: float
+
+    @property
+    def age_s(self) -> float:
+        """How old the applied command is: now minus the sample it answered (inf: none)."""
+        return math.inf if self.answered_s is None else self.t_s - self.answered_s
+
+
+def _key(stamp_s: float) -> int:
+    """A sample stamp as integer nanoseconds (exact matching of samples and answers)."""
+    return int(round(stamp_s * 1e9))
+
+
+class RealtimeLoop:
+    """The stage's side of a real-time loop (see the module docstring).
+
+    The caller owns the clock: :meth:`sample_published` when sample k goes out (its stamp and
+    the wall time), :meth:`command` when a voltage arrives (the stamp it answers, the wall
+    time), :meth:`tick` once per period to get what to apply over the period that ended.
+    """
+
+    def __init__(self, params: RealtimeParams, n_sub: int):
+        params.validate()
+        self.p = params
+        self.dt = 1.0 / params.control_rate_hz
+        self.n_sub = max(1, int(n_sub))
+        self.state = LoopState.ARMING
+        self.reason = ''
+        self.voltage = params.home_voltage_v       # what is applied now
+        self.answered: float | None = None         # stamp the applied command answered
+        self._pending: tuple[float, float, int] | None = None   # (v, answered, sub-step)
+        self._newest_answered = -math.inf
+        self._sent: dict[float, float] = {}        # sample stamp -> wall time published
+        self._period_start_wall = None
+        self._first_wall = None
+        self._last_command_wall = None
+        self._streak = 0
+        self._best_streak = 0
+        self._answered_this = False
+        self._current = None
+        self._lat_i = 0
+        self._late = np.zeros(params.window, dtype=bool)
+        self._lat = np.full(params.window, np.nan)
+        self._i = 0
+        self._n = 0
+        self._healthy_run = 0
+        self.counts = {'samples': 0, 'late': 0, 'stale_commands': 0,
+                       'commands_while_arming': 0, 'fallback_ticks': 0, 'degraded_events': 0}
+
+    # -- events from the caller ---------------------------------------------------------------
+    def sample_published(self, stamp_s: float, wall_s: float) -> None:
+        """Sample ``stamp_s`` went out at ``wall_s`` (monotonic)."""
+        if self._first_wall is None:
+            self._first_wall = wall_s
+            self._last_command_wall = wall_s
+        self._current = _key(stamp_s)
+        self._sent[self._current] = wall_s
+        if len(self._sent) > 64:
+            del self._sent[min(self._sent)]
+        self._period_start_wall = wall_s
+
+    def command(self, voltage_v: float, answers_s: float, wall_s: float) -> str:
+        """A command arrived: 'applied', 'timed' (arming: measured, not applied), 'stale'
+        (not newer than the last command) or 'final' (failed or refused: ignored).
+        """
+        key = _key(answers_s)
+        sent = self._sent.pop(key, None)
+        latency = None if sent is None else wall_s - sent
+        if answers_s <= self._newest_answered:
+            self.counts['stale_commands'] += 1
+            return 'stale'
+        self._newest_answered = answers_s
+        self._last_command_wall = wall_s
+        if latency is not None:
+            self._record_latency(latency)
+        if key == self._current:                 # answered within its own period
+            self._answered_this = True
+        if self.state is LoopState.ARMING:
+            self.counts['commands_while_arming'] += 1
+            ok = latency is not None and latency <= self.p.latency_budget_s
+            self._streak = self._streak + 1 if ok else 0
+            self._best_streak = max(self._best_streak, self._streak)
+            if self._streak >= self.p.handshake_round_trips and self._n >= min(
+                    self.p.window, 200) and self.bad_fraction() <= self.p.degraded_fraction / 2:
+                self.state = LoopState.CLOSED
+                self._reset_window()
+            return 'timed'
+        if self.state in (LoopState.FAILED, LoopState.REFUSED):
+            return 'final'
+        start = self._period_start_wall if self._period_start_wall is not None else wall_s
+        sub = int((wall_s - start) / self.dt * self.n_sub)
+        self._pending = (voltage_v, answers_s, min(max(sub, 0), self.n_sub))
+        return 'applied'
+
+    def tick(self, wall_s: float, t_next_s: float) -> Applied:
+        """The period ends: returns what the stage applies over it (to integrate), then
+        updates the health. ``t_next_s`` is the stamp of the sample that comes next.
+        """
+        p = self.p
+        held = 0
+        if self._pending is not None:
+            v, answered, sub = self._pending
+            self._pending = None
+            held = sub
+            self.voltage, self.answered = v, answered
+        if self._first_wall is not None:
+            self._account(wall_s)
+        if self.state is LoopState.ARMING:
+            self.voltage, self.answered, held = p.home_voltage_v, None, 0
+            if self._first_wall is not None and \
+                    wall_s - self._first_wall > p.handshake_timeout_s:
+                self.state = LoopState.REFUSED
+                self.reason = (f'loop not closed within {p.handshake_timeout_s:g} s '
+                               f'({p.handshake_round_trips} round trips within '
+                               f'{p.latency_budget_s * 1e3:g} ms needed, best run '
+                               f'{self._best_streak})')
+        if self.state in (LoopState.FAILED, LoopState.REFUSED):
+            self._fallback()
+            held = 0
+        self.counts['samples'] += 1
+        return Applied(self.voltage, self.answered, held, t_next_s)
+
+    # -- health ---------------------------------------------------------------------------------
+    def _record_latency(self, latency: float) -> None:
+        self._lat[self._lat_i % self.p.window] = latency
+        self._lat_i += 1
+
+    def _reset_window(self) -> None:
+        self._late[:] = False
+        self._lat[:] = np.nan
+        self._n = 0
+
+    def _account(self, wall_s: float) -> None:
+        """Book the sample that was published at the start of the period that just ended."""
+        p = self.p
+        i = self._i % p.window
+        answered = self._answered_this
+        # not answered within its period: answered late (applied later) or never (missed)
+        late = not answered
+        self._late[i] = late
+        self._answered_this = False
+        self._i += 1
+        self._n = min(self._n + 1, p.window)
+        if self.state not in (LoopState.CLOSED, LoopState.DEGRADED):
+            return
+        if late:
+            self.counts['late'] += 1
+        gap = wall_s - self._last_command_wall
+        bad = self.bad_fraction()
+        if gap > p.command_timeout_s:
+            self._fail(f'no command for {gap * 1e3:.0f} ms (command_timeout_s '
+                       f'{p.command_timeout_s:g} s)')
+        elif self._n >= p.window // 5 and bad > p.failed_fraction:
+            self._fail(f'{bad * 100:.0f} % of the last {self._n} samples late '
+                       f'(failed_fraction {p.failed_fraction:g})')
+        elif gap > p.degraded_gap_s or (self._n >= p.window // 5
+                                         and bad > p.degraded_fraction):
+            if self.state is LoopState.CLOSED:
+                self.counts['degraded_events'] += 1
+                self.reason = (f'no command for {gap * 1e3:.0f} ms' if gap > p.degraded_gap_s
+                               else f'{bad * 100:.0f} % of the last {self._n} samples late')
+            self.state = LoopState.DEGRADED
+            self._healthy_run = 0
+        elif self.state is LoopState.DEGRADED:
+            self._healthy_run += 1
+            if self._healthy_run >= p.window:
+                self.state = LoopState.CLOSED
+                self.reason = ''
+
+    def _fail(self, reason: str) -> None:
+        h = self.health()
+        if 'window_latency_p50_s' in h:
+            reason += (f'; latency p50 {h["window_latency_p50_s"] * 1e3:.2f} ms, p99 '
+                       f'{h["window_latency_p99_s"] * 1e3:.2f} ms')
+        self.state = LoopState.FAILED
+        self.reason = reason
+
+    def _fallback(self) -> None:
+        """Failed or refused: ramp towards the safe voltage, never a step."""
+        p = self.p
+        self.counts['fallback_ticks'] += 1
+        step = p.fallback_slew_v_per_s * self.dt
+        dv = p.safe_voltage_v - self.voltage
+        self.voltage += max(-step, min(step, dv))
+        self.answered = None
+
+    def bad_fraction(self) -> float:
+        """Late or missed samples in the window (0 before any)."""
+        n = self._n
+        if n == 0:
+            return 0.0
+        if n < self.p.window:
+            idx = [(self._i - 1 - j) % self.p.window for j in range(n)]
+            return float(np.mean(self._late[idx]))
+        return float(np.mean(self._late))
+
+    def health(self) -> dict:
+        """Window figures for ``/diagnostics``."""
+        lat = self._lat[~np.isnan(self._lat)]
+        out = {'loop_state': self.state.value, 'window_samples': self._n,
+               'late_fraction': round(self.bad_fraction(), 4)}
+        if lat.size:
+            out['window_latency_p50_s'] = float(np.percentile(lat, 50))
+            out['window_latency_p99_s'] = float(np.percentile(lat, 99))
+            out['window_latency_max_s'] = float(lat.max())
+        if self.reason:
+            out['reason'] = self.reason
+        return out
