@@ -11,7 +11,8 @@ Definitions (the keys of ``summary.json``):
 * ``force_overshoot_pct``: 100 (peak true force in loading+hold - F_d) / F_d.
 * ``mode_switches``: number of mode changes.
 * ``reference_jump_max_m``: at the switch samples, max |x_ref[k] - (x_ref[k-1] +
-  v_ref[k-1] T)|: how far the reference leaves its own first-order continuation;
+  v_ref[k-1] T)|, T the period elapsed between the two samples: how far the reference
+  leaves its own first-order continuation;
   ``reference_slope_jump_max_m_per_s``: max |v_ref[k] - v_ref[k-1]| there.
 * ``voltage_step_at_switch_max_v``: max |v[k] - v[k-1]| over the switch sample and the next;
   ``voltage_step_elsewhere_p99_v``: 99th percentile of |v[k] - v[k-1]| over the other samples
@@ -53,6 +54,10 @@ def figure_failures(summary: Mapping, f_d_n: float) -> list[str]:
             out.append(f'{key} {shown} > {bound * scale:g} {unit}')
     if summary.get('mode_switches') != 2:
         out.append(f'mode_switches {summary.get("mode_switches")} != 2')
+    lost = summary.get('samples_incomplete') or 0
+    if lost:
+        out.append(f'the record lost {lost} samples of the loop: figures over an incomplete '
+                   'record')
     peak = summary.get('peak_force_n')
     if peak is None or not np.isfinite(peak) or peak > PEAK_FORCE_RATIO * f_d_n:
         out.append(f'peak true force {peak} N > {PEAK_FORCE_RATIO:g} F_d')
@@ -147,7 +152,9 @@ def compute_summary(s: Mapping[str, np.ndarray], f_p2f_n: float, f_d_n: float,
     for k in sw:
         if k < 1:
             continue
-        jumps.append(abs(x_ref[k] - (x_ref[k - 1] + v_ref[k - 1] * dt_s)))
+        # over the period actually elapsed (a real-time loop may skip samples)
+        h = dt_s if abs(t[k] - t[k - 1] - dt_s) <= 1e-6 * dt_s else t[k] - t[k - 1]
+        jumps.append(abs(x_ref[k] - (x_ref[k - 1] + v_ref[k - 1] * h)))
         slopes.append(abs(v_ref[k] - v_ref[k - 1]))
     out['reference_jump_max_m'] = float(max(jumps)) if jumps else 0.0
     out['reference_slope_jump_max_m_per_s'] = float(max(slopes)) if slopes else 0.0

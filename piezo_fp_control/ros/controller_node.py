@@ -20,6 +20,7 @@ import time
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import PointStamped, Vector3Stamped, WrenchStamped
+from rcl_interfaces.msg import SetParametersResult
 from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
 from sensor_msgs.msg import JointState
@@ -55,9 +56,11 @@ class FpController(Node):
             self, 'input_timeout_s', 0.05, 'realtime: position/force older than this (wall) '
             'make the controller hold its last command [s]', 0.001, 60.0, read_only=False)
         self.command_age_limit_s = declare_extra(
-            self, 'command_age_limit_s', 0.0035, 'a command applied by the stage older than '
-            'this (its sample to now) counts as not applied: the integrals freeze [s]',
-            0.0, 10.0, read_only=False)
+            self, 'command_age_limit_s', 3.5 / self.settings.value.control_rate_hz,
+            'a command applied by the stage older than this (its sample to now) counts as '
+            'not applied: the integrals freeze (default 3.5 periods) [s]', 0.0, 10.0,
+            read_only=False)
+        self.add_on_set_parameters_callback(self._on_set_extra)
         self.publish_state = declare_extra(self, 'publish_state', True,
                                            'publish controller_state each sample (cell_task '
                                            'and the record need it)')
@@ -95,6 +98,13 @@ class FpController(Node):
         self.create_timer(1.0, self.publish_diagnostics)
         self.create_timer(0.01, self.check_stale, clock=Clock(clock_type=ClockType.STEADY_TIME))
         self._publish_mode(Header())
+
+    def _on_set_extra(self, params) -> SetParametersResult:
+        """The node's own live parameters take effect at once (ranges: the descriptors)."""
+        for p in params:
+            if p.name in ('command_age_limit_s', 'input_timeout_s'):
+                setattr(self, p.name, p.value)
+        return SetParametersResult(successful=True)
 
     def _on_settings(self, params: ControllerParams) -> None:
         self.ctrl.set_params(params)

@@ -11,6 +11,7 @@ import json
 import os
 import time
 
+from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PointStamped, Vector3Stamped, WrenchStamped
 import numpy as np
 from rclpy.node import Node
@@ -25,6 +26,16 @@ from .messages import from_stamp, stamp_ns
 
 __all__ = ['RunMonitor', 'main']
 
+
+
+def _number(text: str):
+    """A diagnostic value as int or float where it is one, else the text."""
+    for kind in (int, float):
+        try:
+            return kind(text)
+        except ValueError:
+            pass
+    return text
 
 
 class RunMonitor(Node):
@@ -64,6 +75,8 @@ class RunMonitor(Node):
         self.create_subscription(Header, 'loop_status', self.on_loop_status, phase_qos)
         self.outcome = None
         self.loop_events: list[list] = []
+        self.stage_loop: dict = {}
+        self.create_subscription(DiagnosticArray, '/diagnostics', self.on_diagnostics, 50)
         self.create_timer(0.2, self.check)
 
     def _put(self, key: str, msg, value) -> None:
@@ -86,6 +99,13 @@ class RunMonitor(Node):
         if name == 'DONE' and self.t_done is None:
             self.t_done = stamp_ns(msg.stamp)
             self._t_done_seen = time.monotonic()
+
+    def on_diagnostics(self, msg: DiagnosticArray) -> None:
+        """Keep the stage's latest loop figures (counts, health) for the summary."""
+        ns = self.get_namespace().rstrip('/')
+        for st in msg.status:
+            if st.name in (f'{ns}/nanocube_sim: loop', 'nanocube_sim: loop'):
+                self.stage_loop = {kv.key: _number(kv.value) for kv in st.values}
 
     def on_outcome(self, msg: Header) -> None:
         """The sequencer's outcome of the cycle."""
@@ -140,6 +160,7 @@ class RunMonitor(Node):
                        outcome=self.outcome or 'aborted: no outcome from cell_task',
                        cycle_completed=self.outcome == 'completed',
                        loop_events=self.loop_events,
+                       stage_loop=self.stage_loop,
                        samples_incomplete=self.incomplete)
         os.makedirs(self.out, exist_ok=True)
         np.savez(os.path.join(self.out, 'series.npz'), **series)

@@ -344,7 +344,9 @@ class NanocubeSim(Node):
         if self._wall0 is None:
             if not self._peers_ready(now):
                 return
-            self._wall0 = now
+            # ticks fall mid-way between period boundaries: a timer's jitter of up to half a
+            # period neither skips nor doubles a period
+            self._wall0 = now - 0.5 * self.dt
             self.publish_sample()
             self._publish_loop_status()
             return
