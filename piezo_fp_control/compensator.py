@@ -51,10 +51,17 @@ class Compensator:
         """Match a stage homed by the ramp v_min -> v_max -> v_home (see ``BoucWen.reset``)."""
         self.model.reset(self.p.v_min_v)
         self.model.step(self.p.v_max_v)
-        self.model.step(self.p.v_home_v)
+        self.home_m = self.model.step(self.p.v_home_v)
         self.inverse: InverseModifiedPI = self.model.inverse()
         self.voltage = self.p.v_home_v
         return self.voltage
+
+    @property
+    def home_effort_n(self) -> float:
+        """The effort for which the homed compensator answers the home voltage: ``K H(v_home)``
+        of the model (a controller that starts with it starts bumplessly).
+        """
+        return self.p.nominal_stiffness_n_per_m * self.home_m
 
     def step(self, effort_n: float) -> float:
         """Voltage for control effort ``effort_n`` (N); NaN/inf is refused (ValueError)."""

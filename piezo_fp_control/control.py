@@ -240,8 +240,16 @@ class FPController:
         s.f_p2f_n, s.f_f2p_n, s.debounce = (params.f_p2f_n, params.f_f2p_n,
                                             params.debounce_samples)
 
-    def reset(self, position_m: float) -> None:
-        """Position mode, at rest at ``position_m``, no integral history."""
+    def reset(self, position_m: float, start_effort_n: float | None = None) -> None:
+        """Position mode, at rest at the measured ``position_m``, no integral history.
+
+        ``start_effort_n``: the effort that the drive's present voltage stands for (the home
+        voltage through the compensator: :meth:`.Compensator.home_effort_n`). The first step
+        then sets the position integral so that its command equals it (bumpless start: the
+        controller takes over from the home voltage as one law takes over from the other at
+        a switch); without it the first command is ``K x`` of the measurement, whatever
+        voltage the compensator makes of that.
+        """
         self.observer.reset(position_m)
         self.supervisor.reset()
         self.int_e = 0.0
@@ -259,6 +267,7 @@ class FPController:
         self._safety_move = None
         self.last_trip = None
         self.last_u = self.p.nominal_stiffness_n_per_m * position_m
+        self._start_effort = start_effort_n
         self.x_ref = position_m
         self.v_ref = 0.0
         self._t_prev: float | None = None
@@ -400,7 +409,11 @@ class FPController:
             else:
                 xd, vd, ad = self._position_reference(t, position_segment)
                 e, ed, base = self._position_terms(position_m, v_hat, xd, vd, ad)
-                if drive.applied and drive.limit * e <= 0:     # u grows with int_e
+                if self._start_effort is not None:            # bumpless start
+                    s_star = self._inverse_robust_p(self._start_effort - base)
+                    self.int_e = (s_star - ed - p.lambda_1_per_s * e) / p.lambda_2_per_s2
+                    self._start_effort = None
+                elif drive.applied and drive.limit * e <= 0:   # u grows with int_e
                     self.int_e += e * dt
                 else:
                     self.counts['frozen_integrals'] += 1

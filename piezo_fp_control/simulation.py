@@ -241,7 +241,7 @@ def run_experiment(cfg: SimConfig, model: ModifiedPI,
     task = CellTask(cfg.task)
     dt = stage.dt
     meas = stage.begin(tare=True)
-    ctrl.reset(meas.position_m)
+    ctrl.reset(meas.position_m, comp.home_effort_n)      # bumpless: starts at the home voltage
     home = meas.position_m
     tp = cfg.task
     n_max = int((tp.start_delay_s + tp.settle_s + tp.approach_max_distance_m /

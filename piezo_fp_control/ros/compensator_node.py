@@ -4,6 +4,8 @@ Loads the identified weights (``pi.*`` parameters, from the params YAML that ``p
 or ``simulate`` writes), streams the analytic inverse one sample at a time, clamps to the
 drive range with an optional slew limit, counts and logs every clamp. The voltage carries the
 stamp of the effort it answers. Non-finite efforts are dropped, counted and logged.
+``home_effort`` (geometry_msgs/WrenchStamped, latched): the effort that the homed compensator
+answers with the home voltage, from which the controller starts (bumpless start).
 """
 
 from __future__ import annotations
@@ -21,6 +23,7 @@ from ..hysteresis import model_from_params, WEIGHT_PARAMS
 from .common import (
     DIAG_QOS,
     input_qos,
+    LATCHED_QOS,
     NodeExit,
     run_nodes,
     SAMPLE_QOS,
@@ -61,6 +64,12 @@ class PiCompensator(Node):
             raise NodeExit(2, f'pi_compensator: bad weights: {exc}') from None
         self.comp = Compensator(model, self.settings.value)
         self.pub = self.create_publisher(Vector3Stamped, 'voltage', SAMPLE_QOS)
+        # the effort that the homed compensator answers with the home voltage: the controller
+        # starts from it (bumpless start)
+        self.pub_home = self.create_publisher(WrenchStamped, 'home_effort', LATCHED_QOS)
+        home = WrenchStamped()
+        home.wrench.force.x = self.comp.home_effort_n
+        self.pub_home.publish(home)
         self.pub_diag = self.create_publisher(DiagnosticArray, '/diagnostics', DIAG_QOS)
         qin = input_qos(self)
         self.create_subscription(WrenchStamped, 'control_effort', self.on_effort, qin)

@@ -5,7 +5,9 @@ with that sample's stamp have arrived; publishes ``control_effort`` with the sam
 ``controller_state`` (references, sliding surfaces, estimates, mode) for the sequencer and the
 record. ``mode`` is latched and re-published at each switch, stamped with the switch sample.
 Reference segments come from ``reference/position`` and ``reference/force`` (latched), the
-phase from ``phase``.
+phase from ``phase``. The first command equals the compensator's ``home_effort`` (latched), so
+the controller takes over from the home voltage without a bump; in lockstep the first sample
+waits for it.
 
 Gains change live (``ros2 param set``): a valid change takes effect at the next sample, an
 invalid one is refused with a reason. Non-finite inputs are dropped and counted. In realtime
@@ -18,6 +20,7 @@ from __future__ import annotations
 import math
 import time
 
+from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import PointStamped, Vector3Stamped, WrenchStamped
 from rcl_interfaces.msg import SetParametersResult
@@ -80,6 +83,8 @@ class FpController(Node):
         self.create_subscription(JointTrajectory, 'reference/force', self.on_force_ref,
                                  LATCHED_QOS)
         self.create_subscription(Header, 'phase', self.on_phase, LATCHED_QOS)
+        self.create_subscription(WrenchStamped, 'home_effort', self.on_home_effort, LATCHED_QOS)
+        self._home_effort = None
         self.position_segment = None
         self.force_segment = None
         self.phase = Phase.IDLE
@@ -143,6 +148,13 @@ class FpController(Node):
         self._applied[ns] = DriveState(limit=int(round(v.z)), applied=applied)
         self._try_step(ns, msg.header.stamp)
 
+    def on_home_effort(self, msg: WrenchStamped) -> None:
+        """The compensator's effort for the home voltage: the first command (bumpless)."""
+        if math.isfinite(msg.wrench.force.x) and self._home_effort is None:
+            self._home_effort = msg.wrench.force.x
+            for ns in sorted(set(self._pos) & set(self._force)):   # samples that waited
+                self._try_step(ns, Time(sec=ns // 1_000_000_000, nanosec=ns % 1_000_000_000))
+
     def _drop(self, what: str, value: float) -> None:
         self.counts['dropped_non_finite'] += 1
         self.get_logger().error(f'dropped a non-finite {what} sample ({value})',
@@ -175,6 +187,8 @@ class FpController(Node):
     def _try_step(self, ns: int, stamp) -> None:
         if ns not in self._pos or ns not in self._force:
             return
+        if not self._started and self._home_effort is None and not self.realtime:
+            return                  # lockstep: the first command waits for the home effort
         if ns in self._applied:
             self._drive = self._applied.pop(ns)
         elif not self.realtime:
@@ -189,7 +203,10 @@ class FpController(Node):
             self.pub_effort.publish(self._effort)
             return
         if not self._started:
-            self.ctrl.reset(x)
+            if self._home_effort is None:
+                self.get_logger().warning('no home_effort from pi_compensator yet: the first '
+                                          'command is not bumpless')
+            self.ctrl.reset(x, self._home_effort)
             self._started = True
         t = sample_time(stamp, self.ctrl.dt)
         out = self.ctrl.step(t, x, f, self.phase, self.position_segment, self.force_segment,
