@@ -1,13 +1,29 @@
-"""Figures of a run, computed from its time series (in-process or recorded), SI units.
+"""Figures of a run, computed from its time series (in-process, distributed or from a bag),
+SI units. One function, :func:`compute_summary`, for all three, so a figure has one
+definition wherever it is computed.
 
-Definitions (the keys of ``summary.json``):
+Definitions (the keys of ``summary.json``). *True* figures use the ground truth of the
+simulated plant; ``..._measured`` ones use the sensors (the capacitive position sensor, the
+tared force sensor), which is what a lab (and the paper) can report; ``..._noise_floor``
+is the largest sensor error (``|measured - true|``) over the same window: what the sensor
+alone contributes to the measured figure, so what control cannot win back.
 
-* ``position_error_max_m``: max |x_ref - x_true| over samples in position mode during the
-  free-motion phases (approach and retraction); ``..._measured_m`` uses the sensor.
-* ``force_error_max_n``: max |F_ref - F_true| during the hold phase; ``..._measured_n`` uses
-  the (tared) force sensor.
-* ``contact_overshoot_pct``: 100 (peak true force in the 50 ms after the P2F switch - F_P2F)
-  / F_P2F (negative: the force never exceeded the threshold there).
+* ``position_error_max_m``: max |x_ref - x_true| over every sample in position mode (the
+  start-up before the approach, the approach, the retraction, an abort's retraction);
+  ``_measured_m`` against the sensor; ``position_error_noise_floor_m``.
+* ``startup_position_excursion_m``: max |x_true - x_true[0]| before the cycle starts
+  (phase IDLE): how far the stage moved while the controller took over from the home
+  voltage (0 for a bumpless start).
+* ``force_error_max_n``: max |F_ref - F_true| during the hold; ``_measured_n`` against the
+  force sensor; ``force_error_noise_floor_n``.
+* ``force_error_force_mode_max_n``: max |F_ref - F_true| over every sample in force mode,
+  from the P2F switch to the sample before the F2P switch (the dwell and both ramps
+  included); ``_measured_n``; ``force_error_force_mode_noise_floor_n``.
+* ``contact_overshoot_pct``: 100 (peak true force - F_P2F) / F_P2F over the whole contact
+  dwell: from the P2F switch while the force reference stays at its value at the switch
+  (F_P2F, for the task's ``contact_dwell_s``) (negative: the force never exceeded the
+  threshold there); ``_measured_pct`` with the sensor; ``contact_overshoot_noise_floor_pct``:
+  100 max |F_meas - F_true| / F_P2F over the dwell.
 * ``force_overshoot_pct``: 100 (peak true force in loading+hold - F_d) / F_d.
 * ``mode_switches``: number of mode changes.
 * ``reference_jump_max_m``: at the switch samples, max |x_ref[k] - (x_ref[k-1] +
@@ -17,6 +33,9 @@ Definitions (the keys of ``summary.json``):
 * ``voltage_step_at_switch_max_v``: max |v[k] - v[k-1]| over the switch sample and the next;
   ``voltage_step_elsewhere_p99_v``: 99th percentile of |v[k] - v[k-1]| over the other samples
   of the cycle.
+* ``peak_force_n``: the largest true force of the run.
+
+A window with no sample gives NaN (``null`` in ``summary.json``).
 """
 
 from __future__ import annotations
@@ -28,25 +47,27 @@ import numpy as np
 from .supervisor import Mode, Phase
 
 __all__ = ['SERIES_FIELDS', 'STATE_NAMES', 'compute_summary', 'phase_series', 'assemble_series',
-           'PAPER_BARS', 'PEAK_FORCE_RATIO', 'figure_failures']
+           'PAPER_BARS', 'STARTUP_BAR', 'PEAK_FORCE_RATIO', 'figure_failures']
 
-#: The paper's figures (Fallahinia et al., IV): (summary key, bound, unit scale, unit).
+#: The bars a run is held to: (summary key, bound, unit scale, unit). The paper's figures
+#: (Fallahinia et al., IV) on our true figures, and a bumpless start (our own bar).
 PAPER_BARS = (('position_error_max_m', 0.59e-6, 1e6, 'um'),
-              ('force_error_max_n', 4.48e-3, 1e3, 'mN'),
+              ('force_error_force_mode_max_n', 4.48e-3, 1e3, 'mN'),
               ('contact_overshoot_pct', 7.9, 1.0, '%'))
+STARTUP_BAR = ('startup_position_excursion_m', 50e-9, 1e9, 'nm')
 #: A completed cycle never pressed harder than this multiple of F_d (true force).
 PEAK_FORCE_RATIO = 1.1
 
 
 def figure_failures(summary: Mapping, f_d_n: float) -> list[str]:
     """What keeps a run from counting as a completed cycle within the figures (empty: it
-    does): the outcome, the paper's bars, two switches, and the true peak force at most
-    ``PEAK_FORCE_RATIO`` F_d. A figure that is missing (NaN, None) fails.
+    does): the outcome, the paper's bars and the start-up bar, two switches, and the true
+    peak force at most ``PEAK_FORCE_RATIO`` F_d. A figure that is missing (NaN, None) fails.
     """
     out = []
     if summary.get('outcome') != 'completed':
         out.append(f'outcome: {summary.get("outcome")}')
-    for key, bound, scale, unit in PAPER_BARS:
+    for key, bound, scale, unit in PAPER_BARS + (STARTUP_BAR,):
         value = summary.get(key)
         if value is None or not np.isfinite(value) or value > bound:
             shown = 'missing' if value is None or not np.isfinite(value) else \
@@ -121,33 +142,49 @@ def compute_summary(s: Mapping[str, np.ndarray], f_p2f_n: float, f_d_n: float,
     mode = np.asarray(s['mode'])
     t = np.asarray(s['t_s'])
     in_cycle = (phase != Phase.IDLE)
-    free = np.isin(phase, (Phase.APPROACH, Phase.RETRACT)) & (mode == Mode.POSITION)
+    position_mode = mode == Mode.POSITION
+    force_mode = mode == Mode.FORCE
     hold = phase == Phase.HOLD
     contact = np.isin(phase, (Phase.LOADING, Phase.HOLD))
+    x_true, x_meas, f_true, f_meas = (np.asarray(s[k]) for k in
+                                      ('x_true_m', 'x_meas_m', 'f_true_n', 'f_meas_n'))
     out: dict = {}
 
     def amax(x, mask):
         return float(np.max(np.abs(x[mask]))) if np.any(mask) else float('nan')
 
-    out['position_error_max_m'] = amax(s['x_ref_m'] - s['x_true_m'], free)
-    out['position_error_max_measured_m'] = amax(s['x_ref_m'] - s['x_meas_m'], free)
-    out['force_error_max_n'] = amax(s['f_ref_n'] - s['f_true_n'], hold)
-    out['force_error_max_measured_n'] = amax(s['f_ref_n'] - s['f_meas_n'], hold)
+    def errors(name, ref, true, meas, mask, unit):
+        out[f'{name}_max_{unit}'] = amax(ref - true, mask)
+        out[f'{name}_max_measured_{unit}'] = amax(ref - meas, mask)
+
+    x_ref, f_ref = np.asarray(s['x_ref_m']), np.asarray(s['f_ref_n'])
+    errors('position_error', x_ref, x_true, x_meas, position_mode, 'm')
+    out['position_error_noise_floor_m'] = amax(x_meas - x_true, position_mode)
+    idle = phase == Phase.IDLE
+    out['startup_position_excursion_m'] = amax(x_true - x_true[0], idle) if t.size \
+        else float('nan')
+    errors('force_error', f_ref, f_true, f_meas, hold, 'n')
+    out['force_error_noise_floor_n'] = amax(f_meas - f_true, hold)
+    errors('force_error_force_mode', f_ref, f_true, f_meas, force_mode, 'n')
+    out['force_error_force_mode_noise_floor_n'] = amax(f_meas - f_true, force_mode)
 
     sw = np.flatnonzero(np.diff(mode) != 0) + 1
     out['mode_switches'] = int(sw.size)
     p2f = [k for k in sw if mode[k] == Mode.FORCE]
     if p2f:
-        k0 = p2f[0]
-        window = (t >= t[k0]) & (t <= t[k0] + 0.050)
-        peak = float(np.max(s['f_true_n'][window]))
-        out['contact_overshoot_pct'] = 100.0 * (peak - f_p2f_n) / f_p2f_n
+        dwell = contact_dwell(f_ref, mode, p2f[0])
+        for suffix, force in (('', f_true), ('_measured', f_meas)):
+            peak = float(np.max(force[dwell]))
+            out[f'contact_overshoot{suffix}_pct'] = 100.0 * (peak - f_p2f_n) / f_p2f_n
+        out['contact_overshoot_noise_floor_pct'] = 100.0 * amax(f_meas - f_true, dwell) \
+            / f_p2f_n
     else:
-        out['contact_overshoot_pct'] = float('nan')
-    out['force_overshoot_pct'] = (100.0 * (float(np.max(s['f_true_n'][contact])) - f_d_n)
+        for key in ('', '_measured', '_noise_floor'):
+            out[f'contact_overshoot{key}_pct'] = float('nan')
+    out['force_overshoot_pct'] = (100.0 * (float(np.max(f_true[contact])) - f_d_n)
                                   / f_d_n) if np.any(contact) else float('nan')
 
-    x_ref, v_ref, volt = (np.asarray(s[k]) for k in ('x_ref_m', 'v_ref_m_per_s', 'voltage_v'))
+    v_ref, volt = np.asarray(s['v_ref_m_per_s']), np.asarray(s['voltage_v'])
     jumps, slopes = [], []
     for k in sw:
         if k < 1:
@@ -168,6 +205,20 @@ def compute_summary(s: Mapping[str, np.ndarray], f_p2f_n: float, f_d_n: float,
     out['voltage_step_at_switch_max_v'] = float(np.max(dv[at_switch])) if sw.size else 0.0
     out['voltage_step_elsewhere_p99_v'] = float(np.percentile(dv[elsewhere], 99)) \
         if np.any(elsewhere) else float('nan')
-    out['peak_force_n'] = float(np.max(s['f_true_n']))
+    out['peak_force_n'] = float(np.max(f_true)) if t.size else float('nan')
     out['phases_seen'] = sorted({Phase(int(p)).name for p in np.unique(phase)})
     return out
+
+
+def contact_dwell(f_ref: np.ndarray, mode: np.ndarray, k_switch: int) -> np.ndarray:
+    """The samples of the contact dwell: from the P2F switch ``k_switch`` while the run is in
+    force mode and the force reference keeps its value at the switch (F_P2F: the task holds
+    it exactly for ``contact_dwell_s``, then ramps).
+    """
+    f_ref = np.asarray(f_ref)
+    left = np.flatnonzero((f_ref[k_switch:] != f_ref[k_switch])
+                          | (np.asarray(mode)[k_switch:] != Mode.FORCE))
+    end = k_switch + (int(left[0]) if left.size else f_ref.size - k_switch)
+    mask = np.zeros(f_ref.size, dtype=bool)
+    mask[k_switch:end] = True
+    return mask

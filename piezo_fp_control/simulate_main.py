@@ -173,24 +173,50 @@ def _clean(obj):
     return obj
 
 
+#: The figures table: (name, unit, scale, the paper's figure, summary keys of ours against the
+#: sensor (as the paper measured), ours against the ground truth (the bar is on it), and the
+#: sensor's noise floor over the same window).
+FIGURE_ROWS = (
+    ('position error max, position mode', 'um', 1e6, 0.59, 'position_error_max_measured_m',
+     'position_error_max_m', 'position_error_noise_floor_m'),
+    ('force error max, force mode', 'mN', 1e3, 4.48, 'force_error_force_mode_max_measured_n',
+     'force_error_force_mode_max_n', 'force_error_force_mode_noise_floor_n'),
+    ('force error max, hold', 'mN', 1e3, None, 'force_error_max_measured_n',
+     'force_error_max_n', 'force_error_noise_floor_n'),
+    ('contact overshoot, whole dwell', '%', 1.0, 7.9, 'contact_overshoot_measured_pct',
+     'contact_overshoot_pct', 'contact_overshoot_noise_floor_pct'),
+    ('start-up excursion (true)', 'nm', 1e9, None, None, 'startup_position_excursion_m', None),
+)
+
+
+def _num(value, scale: float = 1.0) -> str:
+    if value is None or (isinstance(value, float) and not math.isfinite(value)):
+        return '-'
+    return f'{value * scale:.4g}'
+
+
 def _table(s: dict) -> str:
-    rows = [
-        ('position error max (true)', s['position_error_max_m'] * 1e6, 'um', '<= 0.59'),
-        ('position error max (measured)', s['position_error_max_measured_m'] * 1e6, 'um', ''),
-        ('force error max in hold (true)', s['force_error_max_n'] * 1e3, 'mN', '<= 4.48'),
-        ('force error max (measured)', s['force_error_max_measured_n'] * 1e3, 'mN', ''),
-        ('contact overshoot', s['contact_overshoot_pct'], '%', '<= 7.9'),
-        ('force overshoot', s['force_overshoot_pct'], '%', ''),
-        ('mode switches', s['mode_switches'], '', '== 2'),
-        ('reference jump at switches', s['reference_jump_max_m'] * 1e9, 'nm', '< 1'),
-        ('voltage step at switches', s['voltage_step_at_switch_max_v'], 'V', ''),
-        ('voltage step elsewhere p99', s['voltage_step_elsewhere_p99_v'], 'V', ''),
-        ('sim time / wall time', s['realtime_factor'], 'x', '>= 20'),
-    ]
+    """The figures of a summary as printed by ``simulate`` and ``run_experiment.sh``."""
     lines = [f'outcome: {s.get("outcome", "unknown")}',
-             f'{"figure":34s} {"value":>10s} {"unit":4s}  paper bar']
-    for name, value, unit, bar in rows:
-        lines.append(f'{name:34s} {value:10.4g} {unit:4s}  {bar}')
+             f'{"figure":34s} {"unit":4s} {"paper":>7s} {"measured":>9s} {"true":>9s} '
+             f'{"noise floor":>11s}']
+    for name, unit, scale, paper, measured, true, floor in FIGURE_ROWS:
+        cells = [_num(paper)] + [_num(s.get(k), scale) if k else '-'
+                                 for k in (measured, true, floor)]
+        lines.append(f'{name:34s} {unit:4s} {cells[0]:>7s} {cells[1]:>9s} {cells[2]:>9s} '
+                     f'{cells[3]:>11s}')
+    others = (
+        ('force overshoot (true)', s.get('force_overshoot_pct'), 1.0, '%'),
+        ('mode switches', s.get('mode_switches'), 1.0, ''),
+        ('reference jump at switches', s.get('reference_jump_max_m'), 1e9, 'nm'),
+        ('voltage step at switches', s.get('voltage_step_at_switch_max_v'), 1.0, 'V'),
+        ('voltage step elsewhere p99', s.get('voltage_step_elsewhere_p99_v'), 1.0, 'V'),
+    )
+    for name, value, scale, unit in others:
+        lines.append(f'{name:34s} {unit:4s} {"":>7s} {"":>9s} {_num(value, scale):>9s}')
+    lines.append('bars (exit 0): true <= paper, start-up <= 50 nm, 2 switches')
+    if s.get('realtime_factor') is not None:
+        lines.append(f'sim time / wall time: {s["realtime_factor"]:.3g}x')
     return '\n'.join(lines)
 
 

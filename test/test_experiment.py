@@ -18,6 +18,7 @@ PAPER_POSITION_M = 0.59e-6
 PAPER_FORCE_N = 4.48e-3
 PAPER_OVERSHOOT_PCT = 7.9
 MARGIN = 0.75            # we must beat each figure by at least 25 %
+STARTUP_BAR_M = 50e-9    # a bumpless start: the stage moves less than this before the approach
 
 
 @pytest.fixture(scope='module')
@@ -29,25 +30,57 @@ def simulated(tmp_path_factory):
     return out, summary
 
 
+#: The keys that a run's series gives, with the same definitions in-process, distributed and
+#: from a bag (piezo_fp_control.metrics).
+SERIES_KEYS = (
+    'position_error_max_m', 'position_error_max_measured_m', 'position_error_noise_floor_m',
+    'startup_position_excursion_m', 'force_error_max_n', 'force_error_max_measured_n',
+    'force_error_noise_floor_n', 'force_error_force_mode_max_n',
+    'force_error_force_mode_max_measured_n', 'force_error_force_mode_noise_floor_n',
+    'contact_overshoot_pct', 'contact_overshoot_measured_pct',
+    'contact_overshoot_noise_floor_pct', 'force_overshoot_pct', 'mode_switches',
+    'reference_jump_max_m', 'reference_slope_jump_max_m_per_s', 'voltage_step_at_switch_max_v',
+    'voltage_step_elsewhere_p99_v', 'peak_force_n')
+
+
 def test_summary_has_every_key(simulated):
     _, s = simulated
-    keys = ['position_error_max_m', 'position_error_max_measured_m', 'force_error_max_n',
-            'force_error_max_measured_n', 'contact_overshoot_pct', 'force_overshoot_pct',
-            'mode_switches', 'reference_jump_max_m', 'reference_slope_jump_max_m_per_s',
-            'voltage_step_at_switch_max_v', 'voltage_step_elsewhere_p99_v', 'pi_fit_rms_pct',
-            'sim_time_s', 'wall_time_s']
+    keys = SERIES_KEYS + ('pi_fit_rms_pct', 'sim_time_s', 'wall_time_s', 'outcome',
+                          'cycle_completed')
     assert not [k for k in keys if k not in s]
+    assert not [k for k in SERIES_KEYS if s[k] is None]          # every window had samples
 
 
 def test_paper_figures_are_beaten(simulated):
+    """The paper's bars on our true figures, under the definitions that compare like with
+    like: the position over all of position mode (start-up included), the force over all of
+    force mode, the overshoot over the whole dwell."""
     _, s = simulated
     assert s['position_error_max_m'] <= MARGIN * PAPER_POSITION_M
-    assert s['force_error_max_n'] <= MARGIN * PAPER_FORCE_N
+    assert s['force_error_force_mode_max_n'] <= MARGIN * PAPER_FORCE_N
     assert s['contact_overshoot_pct'] <= MARGIN * PAPER_OVERSHOOT_PCT
+    assert s['startup_position_excursion_m'] <= STARTUP_BAR_M
     assert s['mode_switches'] == 2
     assert s['reference_jump_max_m'] < 1e-9
     assert s['pi_fit_rms_pct'] <= 1.0
-    assert s['cycle_completed']
+    assert s['outcome'] == 'completed' and s['cycle_completed']
+
+
+def test_measured_figures_hold_the_true_ones_and_the_sensor(simulated):
+    """A measured figure differs from the true one by at most the sensor's noise floor over
+    the same window (|ref - meas| <= |ref - true| + |meas - true|), and the hold is a part
+    of force mode."""
+    _, s = simulated
+    for true, measured, floor in (
+            ('position_error_max_m', 'position_error_max_measured_m',
+             'position_error_noise_floor_m'),
+            ('force_error_max_n', 'force_error_max_measured_n', 'force_error_noise_floor_n'),
+            ('force_error_force_mode_max_n', 'force_error_force_mode_max_measured_n',
+             'force_error_force_mode_noise_floor_n'),
+            ('contact_overshoot_pct', 'contact_overshoot_measured_pct',
+             'contact_overshoot_noise_floor_pct')):
+        assert abs(s[measured] - s[true]) <= s[floor] * (1 + 1e-12), measured
+    assert s['force_error_max_n'] <= s['force_error_force_mode_max_n']
 
 
 def test_switches_are_smooth(simulated):
@@ -89,8 +122,9 @@ def test_other_seeds_meet_the_paper_figures(default_config, identified, seed):
                               stage=dataclasses.replace(default_config.stage, seed=seed))
     _, s = run_experiment(cfg, identified[0].model)
     assert s['position_error_max_m'] <= MARGIN * PAPER_POSITION_M
-    assert s['force_error_max_n'] <= MARGIN * PAPER_FORCE_N
+    assert s['force_error_force_mode_max_n'] <= MARGIN * PAPER_FORCE_N
     assert s['contact_overshoot_pct'] <= MARGIN * PAPER_OVERSHOOT_PCT
+    assert s['startup_position_excursion_m'] <= STARTUP_BAR_M
     assert s['mode_switches'] == 2
 
 
@@ -116,3 +150,25 @@ def test_bad_setting_exits_with_a_one_line_error(tmp_path):
                           cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
     assert proc.returncode == 2
     assert proc.stderr.strip().count('\n') == 0 and 'eta_2_n' in proc.stderr
+
+
+def drifted(model, scale: float, offset_m: float):
+    """The identified model with its PI weights scaled and its offset moved (weights that
+    no longer match the stage, as after drift)."""
+    from piezo_fp_control.hysteresis import ModifiedPI, PIModel
+    pi = PIModel(model.pi.thresholds, model.pi.weights * scale, model.pi.offset + offset_m)
+    return ModifiedPI(pi, model.shape, v0=model.v)
+
+
+@pytest.mark.parametrize('scale, offset_m', [(1.0, 0.0), (1.1, 0.0), (0.9, 0.0),
+                                             (1.0, 5e-6), (1.0, -5e-6)])
+def test_bumpless_start_with_nominal_and_drifted_weights(default_config, identified, scale,
+                                                         offset_m):
+    """The first command is the home voltage, and the stage does not move more than 50 nm
+    while the controller takes over, however wrong the weights (before the fix: 2.1 um with
+    the nominal weights, up to 13 um with these)."""
+    series, s = run_experiment(default_config, drifted(identified[0].model, scale, offset_m))
+    assert series['voltage_v'][0] == pytest.approx(default_config.stage.v_home_v, abs=1e-9)
+    assert s['startup_position_excursion_m'] <= STARTUP_BAR_M
+    assert s['outcome'] == 'completed'
+
