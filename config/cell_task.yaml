@@ -17,3 +17,4 @@ cell_task:
     retract_accel_m_per_s2: 2.5e-3
     final_settle_s: 0.2
     loop_pause_timeout_s: 2.0          # realtime: a degraded loop pauses the approach this long at most
+    force_unreachable_s: 0.2           # drive at its limit, force short of F_ref this long: unload, abort

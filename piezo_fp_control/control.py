@@ -208,6 +208,7 @@ class ControlOutput:
     f_ref_n: float
     s_p: float
     s_f: float
+    drive_limited_s: float = 0.0
 
 
 class FPController:
@@ -274,6 +275,7 @@ class FPController:
         self._last_out: ControlOutput | None = None
         self.last_dt = self.dt
         self.counts = {'repeated': 0, 'out_of_order': 0, 'gaps': 0, 'frozen_integrals': 0}
+        self.drive_limited_s = 0.0
 
     @property
     def mode(self) -> Mode:
@@ -350,7 +352,10 @@ class FPController:
 
         Anti-windup (``drive``): conditional integration. An integral is frozen while the
         commands are not applied, and while the drive is at the limit in the direction in
-        which that integral's increment would push it.
+        which that integral's increment would push it. ``drive_limited_s`` (in the output)
+        counts how long, in force mode, the drive has been held at the limit in the
+        direction the force error asks for (the force cannot follow its reference): the
+        sequencer ends the loading on it (:class:`.CellTask`).
         """
         dt = self.period(t)
         if dt is None:
@@ -376,6 +381,8 @@ class FPController:
         mode = self.supervisor.mode
         fd = force_segment.evaluate(t)[0] if force_segment is not None else 0.0
         s_p = s_f = 0.0
+        if mode is not Mode.FORCE or switched:
+            self.drive_limited_s = 0.0
         if mode is Mode.FORCE:
             if switched:                                      # P2F: hand over
                 xd, vd, ad = self._position_reference(t, position_segment)
@@ -392,6 +399,11 @@ class FPController:
                     self.int_f += (force_n - fd) * dt
                 else:
                     self.counts['frozen_integrals'] += 1
+                # how long the drive has been unable to move the force towards its reference
+                if drive.applied and drive.limit * (fd - force_n) > 0:
+                    self.drive_limited_s += dt
+                else:
+                    self.drive_limited_s = 0.0
                 self._track(x_hat, v_hat, dt)
             s_f = self._s_f(position_m, v_hat)
             u = self._force_terms(position_m, v_hat, force_n, fd) + self._robust_f(s_f) \
@@ -421,7 +433,8 @@ class FPController:
             u = base + self._robust_p(s_p)
             self.x_ref, self.v_ref = xd, vd
         self.last_u = u
-        out = ControlOutput(u, mode, switched, self.x_ref, self.v_ref, fd, s_p, s_f)
+        out = ControlOutput(u, mode, switched, self.x_ref, self.v_ref, fd, s_p, s_f,
+                            self.drive_limited_s)
         self._last_out = out
         return out
 

@@ -108,6 +108,9 @@ _DOCS: dict[str, tuple[str, float | None, float | None]] = {
     'final_settle_s': ('rest after the retraction before the cycle ends', 0.0, 60.0),
     'loop_pause_timeout_s': ('abort if the real-time loop stays degraded this long while the '
                              'approach is paused', 0.0, 600.0),
+    'force_unreachable_s': ('in loading or hold: the drive held at its limit with the force '
+                            'short of its reference this long ends the cycle (unload, '
+                            'retract): the force is not reachable', 0.0, 600.0),
     # identification
     'frequency_hz': ('frequency of the decaying identification sinusoid', 0.0, 20.0),
     'cycles': ('number of sinusoid cycles', 2, 10000),

@@ -254,6 +254,7 @@ def run_experiment(cfg: SimConfig, model: ModifiedPI,
     t_switch = x_switch = None
     started = False
     drive = DriveState(applied=False)        # sample 0: no command applied yet
+    limited = None                           # (t, drive_limited_s, force) of the last sample
     cp = cfg.compensator
     wall0 = time.perf_counter()
     k = 0
@@ -263,9 +264,10 @@ def run_experiment(cfg: SimConfig, model: ModifiedPI,
         if not started and t >= tp.start_delay_s - 1e-9:
             task.start(t, home)
             started = True
-        phase = task.step(t, mode, t_switch, x_switch) if started else Phase.IDLE
+        phase = task.step(t, mode, t_switch, x_switch, limited) if started else Phase.IDLE
         out = ctrl.step(t, meas.position_m, meas.force_n, phase, task.position_segment,
                         task.force_segment, drive)
+        limited = (t, out.drive_limited_s, meas.force_n)
         if out.switched:
             t_switch, x_switch = t, meas.position_m
         mode = out.mode

@@ -5,7 +5,10 @@ at F_P2F for ``contact_dwell_s`` after the contact switch, then ramps smoothly t
 hold (F_d for ``hold_s``) -> unloading (smooth ramp down to ``unload_target_n``; the F2P
 switch happens on the way) -> retraction (position control, constant velocity, back to the
 start) -> done. If no contact is found within ``approach_max_distance_m`` the cycle aborts
-and retracts.
+and retracts. If in loading or hold the drive stays at its limit with the force short of its
+reference for ``force_unreachable_s`` (the object is too soft, or too far, for the stage's
+travel), the force is not reachable: the cycle unloads at once from the force reached, then
+retracts, and ends ``aborted: force not reachable (<F> N at the travel limit)``.
 
 The real-time loop's health (:meth:`CellTask.on_loop`, from the stage's ``loop_status``)
 degrades the cycle as a careful operator would: a *degraded* loop stops the approach (the
@@ -25,9 +28,14 @@ import dataclasses
 from .config import check_range
 from .errors import ConfigError
 from .supervisor import Mode, Phase
-from .trajectory import ForceProfile, HoldPosition, Move, RetractPlan
+from .trajectory import ForceProfile, ForceUnload, HoldPosition, Move, RetractPlan
 
-__all__ = ['TaskParams', 'CellTask']
+__all__ = ['TaskParams', 'CellTask', 'SEGMENT_LEAD_S']
+
+#: A segment issued in answer to a sample agrees with the one it replaces for this long after
+#: that sample, so it reaches the controller in time over DDS (the distributed run stays equal
+#: to the in-process one).
+SEGMENT_LEAD_S = 0.05
 
 
 @dataclasses.dataclass(frozen=True)
@@ -50,6 +58,7 @@ class TaskParams:
     retract_accel_m_per_s2: float = 2.5e-3
     final_settle_s: float = 0.2
     loop_pause_timeout_s: float = 2.0
+    force_unreachable_s: float = 0.2
     f_p2f_n: float = 0.015
 
     def validate(self) -> None:
@@ -57,7 +66,7 @@ class TaskParams:
         for name in ('approach_speed_m_per_s', 'approach_accel_m_per_s2',
                      'approach_max_distance_m', 'loading_s', 'desired_force_n', 'hold_s',
                      'unloading_s', 'retract_speed_m_per_s', 'retract_accel_m_per_s2',
-                     'unload_timeout_s', 'loop_pause_timeout_s'):
+                     'unload_timeout_s', 'loop_pause_timeout_s', 'force_unreachable_s'):
             check_range(name, getattr(self, name), 0.0, low_open=True)
         for name in ('start_delay_s', 'settle_s', 'contact_dwell_s', 'final_settle_s'):
             check_range(name, getattr(self, name), 0.0)
@@ -105,13 +114,16 @@ class CellTask:
         self.events.append((t, phase.name))
 
     def step(self, t: float, mode: Mode, mode_changed_at: float | None = None,
-             position_at_change: float | None = None) -> Phase:
+             position_at_change: float | None = None,
+             drive_limited: tuple[float, float, float] | None = None) -> Phase:
         """Advance the phase machine given the controller's mode; returns the phase.
 
         ``mode_changed_at`` is the time of the controller's last switch (the stamp of its
         ``mode`` message) and ``position_at_change`` the measured position at that sample:
         whatever is started by a switch is anchored there, so the plan does not depend on
-        when the sequencer heard of the switch.
+        when the sequencer heard of the switch. ``drive_limited``: (stamp, the controller's
+        ``drive_limited_s``, measured force) of the controller's latest sample; the early
+        unloading it may start is anchored at that stamp, for the same reason.
 
         Each new segment agrees with the one it replaces until well after it is issued (the
         force stays at F_P2F for ``contact_dwell_s`` after contact; the unloading ramp is
@@ -138,6 +150,11 @@ class CellTask:
             elif t >= self.position_segment.t0_s + self.position_segment.duration_s:
                 self._abort(t, self.position_segment.end_m,
                             'no contact within approach_max_distance_m')
+        elif ph in (Phase.LOADING, Phase.HOLD) and drive_limited is not None and \
+                drive_limited[1] >= p.force_unreachable_s - 1e-9:
+            t_d, _, force = drive_limited
+            self._unload_early(t_d + SEGMENT_LEAD_S, force, f'force not reachable '
+                               f'({force:.3f} N at the travel limit)')
         elif ph is Phase.LOADING:
             if t >= self.force_segment.end_s:
                 self._enter(Phase.HOLD, self.force_segment.end_s)
@@ -198,11 +215,35 @@ class CellTask:
                 self._enter(Phase.UNLOADING, t)
                 self.force_segment = ForceProfile(t, min(force_ref_n, p.desired_force_n),
                                                   p.unload_target_n, 0.0, p.unloading_s)
+                self._plan_retraction()
         elif state == 'closed' and ph is Phase.APPROACH and self._paused_at is not None:
             self._paused_at = None
             end = self.start_m + p.approach_max_distance_m
             self.position_segment = Move(t, position_m, end, p.approach_speed_m_per_s,
                                          p.approach_accel_m_per_s2)
+
+    def _plan_retraction(self) -> None:
+        """The F2P switch of an unloading anchors this retraction (issued with the hold in a
+        normal cycle; an unloading that starts in the loading needs it too).
+        """
+        p = self.p
+        if not isinstance(self.position_segment, RetractPlan):
+            self.position_segment = RetractPlan(self.start_m, p.retract_speed_m_per_s,
+                                                p.retract_accel_m_per_s2)
+
+    def _unload_early(self, t_cut: float, force_n: float, reason: str) -> None:
+        """Unload from the force reached (never more than the reference asks at ``t_cut``),
+        from ``t_cut`` on; the present profile runs until then. Then the normal F2P switch
+        and retraction; the cycle ends ``aborted: <reason>``.
+        """
+        p = self.p
+        self._reason = reason
+        self._enter(Phase.UNLOADING, t_cut)
+        seg = self.force_segment
+        start = min(force_n, seg.evaluate(t_cut)[0])
+        self.force_segment = ForceUnload.cutting(seg, t_cut, start, p.unload_target_n,
+                                                 p.unloading_s)
+        self._plan_retraction()
 
     def _abort(self, t: float, position_m: float | None, reason: str) -> None:
         p = self.p

@@ -11,7 +11,7 @@ from __future__ import annotations
 import dataclasses
 import math
 
-__all__ = ['Move', 'HoldPosition', 'ForceProfile', 'HermiteSpline', 'RetractPlan']
+__all__ = ['Move', 'HoldPosition', 'ForceProfile', 'ForceUnload', 'HermiteSpline', 'RetractPlan']
 
 
 @dataclasses.dataclass(frozen=True)
@@ -143,6 +143,49 @@ class ForceProfile:
     def end_s(self) -> float:
         """Time at which the final force is reached."""
         return self.t0_s + self.dwell_s + self.ramp_s
+
+
+@dataclasses.dataclass(frozen=True)
+class ForceUnload:
+    """An unloading that cuts a :class:`ForceProfile` short: the profile (``t0_s`` ..
+    ``ramp_s``) until ``cut_s``, then a cubic smoothstep from ``from_n`` to ``to_n`` in
+    ``unload_s``.
+
+    Until ``cut_s`` it is the profile it replaces, so it may reach the controller any time
+    before then and change nothing (the distributed run stays equal to the in-process one).
+    """
+
+    t0_s: float
+    f0_n: float
+    f1_n: float
+    dwell_s: float
+    ramp_s: float
+    cut_s: float
+    from_n: float
+    to_n: float
+    unload_s: float
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, '_before', ForceProfile(self.t0_s, self.f0_n, self.f1_n,
+                                                         self.dwell_s, self.ramp_s))
+        object.__setattr__(self, '_after', ForceProfile(self.cut_s, self.from_n, self.to_n,
+                                                        0.0, self.unload_s))
+
+    @classmethod
+    def cutting(cls, profile: ForceProfile, cut_s: float, from_n: float, to_n: float,
+                unload_s: float) -> ForceUnload:
+        """``profile`` until ``cut_s``, then down from ``from_n`` to ``to_n``."""
+        return cls(profile.t0_s, profile.f0_n, profile.f1_n, profile.dwell_s, profile.ramp_s,
+                   cut_s, from_n, to_n, unload_s)
+
+    def evaluate(self, t: float) -> tuple[float, float]:
+        """(force N, force rate N/s) at time ``t``."""
+        return (self._before if t < self.cut_s else self._after).evaluate(t)
+
+    @property
+    def end_s(self) -> float:
+        """Time at which the final force is reached."""
+        return self.cut_s + self.unload_s
 
 
 @dataclasses.dataclass(frozen=True)

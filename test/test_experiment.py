@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import subprocess
 import sys
 
@@ -12,6 +13,7 @@ import pytest
 
 from piezo_fp_control.simulate_main import main
 from piezo_fp_control.simulation import run_experiment
+from piezo_fp_control.supervisor import Mode, Phase
 
 # The paper's figures (Fallahinia et al., section IV).
 PAPER_POSITION_M = 0.59e-6
@@ -172,3 +174,56 @@ def test_bumpless_start_with_nominal_and_drifted_weights(default_config, identif
     assert s['startup_position_excursion_m'] <= STARTUP_BAR_M
     assert s['outcome'] == 'completed'
 
+
+SOFT = 400.0        # N/m: 150 mN would need 375 um of indentation, beyond the stage's travel
+
+
+@pytest.fixture(scope='module')
+def unreachable(default_config, identified):
+    import dataclasses
+    cfg = dataclasses.replace(default_config, stage=dataclasses.replace(
+        default_config.stage, object_stiffness_n_per_m=SOFT))
+    return cfg, *run_experiment(cfg, identified[0].model)
+
+
+def test_unreachable_force_ends_the_loading_and_says_so(unreachable):
+    cfg, series, s = unreachable
+    assert not s['cycle_completed']
+    assert re.fullmatch(r'aborted: force not reachable \(0\.\d{3} N at the travel limit\)',
+                        s['outcome']), s['outcome']
+    names = [name for _, name in s['phase_events']]
+    assert names == ['APPROACH', 'LOADING', 'UNLOADING', 'RETRACT', 'DONE']
+    assert s['mode_switches'] == 2                  # a normal unload: F2P on the way down
+    events = dict((name, t0) for t0, name in s['phase_events'])
+    # the loading ended early, well before its planned end
+    assert events['UNLOADING'] < events['LOADING'] + cfg.task.contact_dwell_s + \
+        cfg.task.loading_s
+    # and the stage came back to where it started
+    assert abs(series['x_true_m'][-1] - series['x_true_m'][0]) < 1e-6
+    assert series['f_true_n'][-1] == 0.0                           # off the object
+
+
+def test_no_windup_while_the_drive_is_saturated(unreachable):
+    """At the travel limit the force integral freezes; once the reference comes down the
+    force follows it with the target impedance's lag alone, C_c |x'| = C_c |F_ref'| / k of
+    the object (with a wound-up integral the force would stay at the limit while the
+    reference falls away)."""
+    cfg, series, s = unreachable
+    unload = (series['phase'] == Phase.UNLOADING) & (series['mode'] == Mode.FORCE)
+    dt = 1.0 / cfg.controller.control_rate_hz           # the unloading ramp's steepest rate
+    rate = np.max(np.abs(np.diff(series['f_ref_n'][unload]))) / dt
+    lag = cfg.controller.impedance_damping_n_s_per_m * rate / SOFT
+    excess = np.max(series['f_true_n'][unload] - series['f_ref_n'][unload])
+    assert excess <= 1.25 * lag, (excess, lag)
+    assert np.max(series['voltage_v']) == cfg.stage.v_max_v       # it did reach the limit
+
+
+def test_simulate_exits_3_on_an_unreachable_force(simulated, tmp_path, capsys):
+    out, _ = simulated
+    code = main(['--out', str(tmp_path), '--quiet', '--weights', str(out / 'pi_weights.yaml'),
+                 '--set', f'nanocube_sim:object_stiffness_n_per_m={SOFT}'])
+    assert code == 3
+    s = json.loads((tmp_path / 'summary.json').read_text())
+    assert s['cycle_completed'] is False
+    assert s['outcome'].startswith('aborted: force not reachable (')
+    assert 'force not reachable' in capsys.readouterr().err

@@ -5,7 +5,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from piezo_fp_control.trajectory import ForceProfile, HermiteSpline, Move, RetractPlan
+from piezo_fp_control.trajectory import (
+    ForceProfile,
+    ForceUnload,
+    HermiteSpline,
+    Move,
+    RetractPlan,
+)
 
 
 def sample(seg, t):
@@ -64,3 +70,24 @@ def test_force_profile_is_c1():
     assert np.max(np.abs(np.diff(values[:, 0]))) < 1.01 * np.max(values[:, 1]) * 1e-4
     assert np.max(np.abs(np.diff(values[:, 1]))) < 1e-3
     assert prof.end_s == pytest.approx(2.6)
+
+
+def test_force_unload_is_the_profile_until_the_cut_then_ramps_down():
+    prof = ForceProfile(1.0, 0.015, 0.150, dwell_s=0.1, ramp_s=1.5)
+    cut = ForceUnload.cutting(prof, 1.8, 0.1, 0.0, 1.5)
+    before = np.arange(0.9, 1.8, 1e-3)
+    assert [cut.evaluate(t) for t in before] == [prof.evaluate(t) for t in before]
+    assert cut.evaluate(1.8) == (0.1, 0.0)
+    after = sample(cut, np.arange(1.8, 3.5, 1e-3))
+    assert np.all(np.diff(after[:, 0]) <= 1e-15) and after[-1, 0] == 0.0
+    assert cut.end_s == pytest.approx(3.3)
+
+
+def test_segments_cross_the_wire_unchanged():
+    messages = pytest.importorskip('piezo_fp_control.ros.messages')
+    prof = ForceProfile(1.0, 0.015, 0.150, dwell_s=0.1, ramp_s=1.5)
+    for seg in (prof, ForceUnload.cutting(prof, 1.8, 0.1, 0.0, 1.5), Move(0.1, 0.0, 1e-5, 2e-5,
+                                                                          1e-3),
+                RetractPlan(0.0, 5e-5, 2.5e-3)):
+        back = messages.msg_to_segment(messages.segment_to_msg(seg, messages.to_stamp(1.0)))
+        assert back == seg and type(back) is type(seg)

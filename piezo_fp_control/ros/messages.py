@@ -25,7 +25,7 @@ from builtin_interfaces.msg import Time
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
 from ..metrics import STATE_NAMES as _STATE_NAMES
-from ..trajectory import ForceProfile, HoldPosition, Move, RetractPlan
+from ..trajectory import ForceProfile, ForceUnload, HoldPosition, Move, RetractPlan
 
 __all__ = ['to_stamp', 'from_stamp', 'sample_time', 'stamp_ns', 'segment_to_msg',
            'msg_to_segment', 'STATE_NAMES']
@@ -38,6 +38,8 @@ _KINDS = {
     'hold': (HoldPosition, ['position_m']),
     'retract_plan': (RetractPlan, ['end_m', 'speed_m_per_s', 'accel_m_per_s2']),
     'force_profile': (ForceProfile, ['t0_s', 'f0_n', 'f1_n', 'dwell_s', 'ramp_s']),
+    'force_unload': (ForceUnload, ['t0_s', 'f0_n', 'f1_n', 'dwell_s', 'ramp_s', 'cut_s',
+                                   'from_n', 'to_n', 'unload_s']),
 }
 
 

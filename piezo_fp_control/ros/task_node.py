@@ -112,7 +112,8 @@ class CellTaskNode(Node):
             self.started += 1
         if self.task.phase is not Phase.IDLE:
             before = self.task.phase
-            phase = self.task.step(t, mode, self.t_switch, self.x_switch)
+            phase = self.task.step(t, mode, self.t_switch, self.x_switch,
+                                   (t, values[_I['drive_limited_s']], values[_I['f_meas']]))
             if phase is Phase.DONE and before is not Phase.DONE:
                 self.pub_outcome.publish(Header(stamp=to_stamp(t),
                                                 frame_id=self.task.outcome or ''))
