@@ -37,7 +37,8 @@ from .errors import ConfigError, IdentificationError
 
 __all__ = [
     'play_operator', 'PlayBank', 'PIModel', 'DeadZoneMap', 'ModifiedPI', 'InverseModifiedPI',
-    'IdentificationResult', 'identify', 'default_thresholds', 'save_weights', 'load_weights',
+    'IdentificationResult', 'identify', 'default_thresholds', 'homed_memory', 'save_weights',
+    'load_weights',
 ]
 
 
@@ -339,6 +340,19 @@ class InverseModifiedPI:
         return self._w0 * q + z @ self.inv.weights[1:]
 
 
+def homed_memory(thresholds: Sequence[float], v_min: float, v_max: float,
+                 history: Sequence[float]) -> np.ndarray:
+    """The play operators' outputs after the power-up homing (a ramp from ``v_min`` to
+    ``v_max``: touching the top wipes the memory out) followed by the voltages ``history``.
+    ``thresholds`` without the identity operator's 0.
+    """
+    bank = PlayBank(thresholds, v_min)
+    bank.step(v_max)
+    if len(history):
+        bank.run(history)
+    return bank.z
+
+
 def default_thresholds(v_min: float, v_max: float, n: int) -> np.ndarray:
     """``n`` thresholds ``r_j = j (v_max - v_min) / (2 n)``, j = 0..n-1 (r_0 = 0)."""
     if n < 2:
@@ -361,7 +375,8 @@ class IdentificationResult:
 
 def identify(v: Sequence[float], y: Sequence[float], v_min: float, v_max: float,
              n_play: int = 12, n_deadzone: int = 6, v0: float | None = None,
-             min_slope: float = 0.05) -> IdentificationResult:
+             min_slope: float = 0.05, z0: Sequence[float] | None = None
+             ) -> IdentificationResult:
     """Fit a :class:`ModifiedPI` to measured (voltage, displacement) samples.
 
     Constraints that keep the model invertible: ``p0 >= 1e-6`` (normalised), ``p_i >= 0``
@@ -371,7 +386,10 @@ def identify(v: Sequence[float], y: Sequence[float], v_min: float, v_max: float,
     jointly by bounded nonlinear least squares (``scipy.optimize.least_squares``, trust region
     reflective, analytic Jacobian). Data are normalised to the span for conditioning.
 
-    ``v0`` is the state of the operators before the first sample (default ``v[0]``).
+    ``v0`` is the state of the operators before the first sample (default ``v[0]``): every
+    operator relaxed there; ``z0``, if given, the operators' outputs before the first sample
+    (thresholds ``default_thresholds(v_min, v_max, n_play)[1:]``), for data whose history is
+    known (:func:`homed_memory`).
     """
     from scipy.optimize import least_squares, lsq_linear
 
@@ -388,7 +406,7 @@ def identify(v: Sequence[float], y: Sequence[float], v_min: float, v_max: float,
     mean = float(np.mean(y))
     yn = (y - mean) / span
     r = default_thresholds(v_min, v_max, n_play)
-    bank = PlayBank(r[1:], v[0] if v0 is None else v0)
+    bank = PlayBank(r[1:], (v[0] if v0 is None else v0) if z0 is None else z0)
     phi = np.column_stack([v, bank.run(v), np.ones_like(v)])    # [v, z_1..z_n, 1]
     lb = np.concatenate([[1e-6 / (v_max - v_min)], np.zeros(n_play - 1), [-np.inf]])
     lin = lsq_linear(phi, yn, bounds=(lb, np.full(n_play + 1, np.inf)))

@@ -22,8 +22,14 @@ import numpy as np
 from .compensator import Compensator, CompensatorParams
 from .config import build_settings, check_range, load_params_files
 from .control import ControllerParams, drive_limit_sign, DriveState, FPController
-from .errors import ConfigError
-from .hysteresis import IdentificationResult, identify, ModifiedPI
+from .errors import ConfigError, IdentificationError
+from .hysteresis import (
+    default_thresholds,
+    homed_memory,
+    IdentificationResult,
+    identify,
+    ModifiedPI,
+)
 from .metrics import compute_summary, phase_series, SERIES_FIELDS
 from .plant import Stage, StageParams
 from .supervisor import Mode, Phase
@@ -136,18 +142,25 @@ def load_config(paths: list[str] | None = None, overrides: Mapping[str, Any] | N
 def identification_excitation(p: IdentifyParams) -> tuple[np.ndarray, int]:
     """Voltages: a descent from v_home... to v_min, then a decaying-amplitude sinusoid.
 
-    ``v(t) = v_c - A(t) cos(2 pi f t)``, ``v_c`` the middle of the drive range, ``A`` decaying
-    exponentially from the half range to ``final_amplitude_ratio`` of it, so that the data
-    hold the major loop and a nest of minor loops of every size. Returns the voltages of the
-    sinusoid part and the number of samples of the descent that precede it (not fitted).
+    ``v(t) = v_c - A(t) cos(2 pi f t)``, ``v_c`` the middle of the drive range, ``A`` the
+    half range up to the first maximum (which is therefore ``v_max``, at the sample nearest
+    the crest, exactly) and then decaying exponentially to ``final_amplitude_ratio`` of it,
+    so that the data hold the major loop and a nest of minor loops of every size. Returns
+    the voltages of the sinusoid part and the number of samples of the descent that precede
+    it (not fitted).
     """
     dt = 1.0 / p.control_rate_hz
     n = int(round(p.cycles / p.frequency_hz / dt))
     t = np.arange(n) * dt
     centre = 0.5 * (p.v_max_v + p.v_min_v)
     half = 0.5 * (p.v_max_v - p.v_min_v)
-    decay = np.log(p.final_amplitude_ratio) / (t[-1] if t[-1] > 0 else 1.0)
-    v = centre - half * np.exp(decay * t) * np.cos(2 * np.pi * p.frequency_hz * t)
+    crest = int(round(0.5 / p.frequency_hz / dt))          # the first maximum
+    wave = -np.cos(2 * np.pi * p.frequency_hz * t)
+    span = t[-1] - t[crest]
+    decay = np.log(p.final_amplitude_ratio) / (span if span > 0 else 1.0)
+    amplitude = half / wave[crest] * np.exp(decay * np.maximum(t - t[crest], 0.0))
+    v = centre + amplitude * wave
+    v[crest] = p.v_max_v
     return np.clip(v, p.v_min_v, p.v_max_v), int(round(p.descent_s / dt))
 
 
@@ -155,20 +168,28 @@ def identification_sequence(stage_params: StageParams, p: IdentifyParams
                             ) -> tuple[np.ndarray, int]:
     """The whole voltage sequence of an identification run, one value per control sample:
     a ramp from the home voltage down to v_min, then the excitation. Returns it with the
-    index of the first sample that is fitted (the first time the excitation reaches v_max:
-    from there the play operators' memory no longer depends on the state before).
+    index of the first sample that is fitted: the first time the excitation reaches v_max,
+    after a rise from v_min over the whole range (whatever the stage's state before, its
+    memory is known there).
     """
     v_exc, n_desc = identification_excitation(p)
     descent = np.linspace(stage_params.v_home_v, p.v_min_v, max(n_desc, 2))
-    first_max = int(np.argmax(v_exc >= p.v_max_v - 1e-9 * abs(p.v_max_v)))
-    return np.concatenate([descent, v_exc]), descent.size + first_max
+    top = np.flatnonzero(v_exc >= p.v_max_v)
+    if not top.size:
+        raise IdentificationError(f'the excitation never reaches v_max ({p.v_max_v:g} V)')
+    return np.concatenate([descent, v_exc]), descent.size + int(top[0])
 
 
 def fit_identification(voltages: np.ndarray, positions: np.ndarray, first: int,
                        p: IdentifyParams) -> IdentificationResult:
-    """Fit the model on ``positions[i]``, the measurement after ``voltages[i]`` was held."""
+    """Fit the model on ``positions[i]``, the measurement after ``voltages[i]`` was held,
+    from sample ``first`` on; the play operators start with the memory that the power-up
+    homing and ``voltages[:first]`` left.
+    """
+    r = default_thresholds(p.v_min_v, p.v_max_v, p.n_play)[1:]
+    z0 = homed_memory(r, p.v_min_v, p.v_max_v, voltages[:first])
     return identify(voltages[first:], positions[first:], p.v_min_v, p.v_max_v,
-                    p.n_play, p.n_deadzone, v0=float(voltages[first]))
+                    p.n_play, p.n_deadzone, v0=float(voltages[first]), z0=z0)
 
 
 def run_identification(stage_params: StageParams, p: IdentifyParams,

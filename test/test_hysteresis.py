@@ -171,6 +171,46 @@ def test_identification_fits_a_known_modified_model_closely():
     assert fit.rms_pct < fit.classical_rms_pct
 
 
+@pytest.mark.parametrize('frequency_hz', [1.0, 0.7])
+def test_identification_excitation_reaches_the_top_and_the_fit_starts_there(frequency_hz):
+    from piezo_fp_control.plant import StageParams
+    from piezo_fp_control.simulation import (
+        identification_excitation,
+        identification_sequence,
+        IdentifyParams,
+    )
+    p = IdentifyParams(frequency_hz=frequency_hz)
+    v, _ = identification_excitation(p)
+    assert v.max() == p.v_max_v and v.min() == p.v_min_v
+    seq, first = identification_sequence(StageParams(), p)
+    assert seq[first] == p.v_max_v and np.all(seq[:first] < p.v_max_v)
+
+
+def test_identification_recovers_a_pi_stage_from_the_identification_sequence():
+    """A stage that is exactly a classical PI model, homed, driven by the identification
+    sequence: the fit, started where the memory is known and with that memory, gives its
+    weights back (with the operators started relaxed at v_min, as before, the fit was off
+    by 2 % of span RMS, 11 % max)."""
+    from piezo_fp_control.plant import StageParams
+    from piezo_fp_control.simulation import (
+        fit_identification,
+        identification_sequence,
+        IdentifyParams,
+    )
+    p = IdentifyParams(n_deadzone=0)
+    rng = np.random.default_rng(9)
+    r = default_thresholds(p.v_min_v, p.v_max_v, p.n_play)
+    w = np.abs(rng.normal(size=p.n_play)) * 1e-6 + 0.1e-6
+    stage = ModifiedPI(PIModel(r, w, 3e-6), DeadZoneMap([], [1.0]), v0=p.v_min_v)
+    stage.reset(p.v_min_v)
+    stage.step(p.v_max_v)                      # homing, as the real stage's power-up
+    stage.step(StageParams().v_home_v)
+    seq, first = identification_sequence(StageParams(), p)
+    fit = fit_identification(seq, stage.run(seq), first, p)
+    np.testing.assert_allclose(fit.model.pi.weights, w, rtol=1e-6)
+    assert fit.rms_pct < 1e-6 and fit.max_pct < 1e-6
+
+
 def test_identification_refuses_bad_data():
     from piezo_fp_control.errors import IdentificationError
     v = np.linspace(0, 1, 500)
