@@ -9,8 +9,10 @@ so the in-process simulation and the distributed nodes share one source of numbe
 from __future__ import annotations
 
 import dataclasses
+import difflib
 import math
 import os
+import re
 from typing import Any, Iterable, Mapping
 
 import yaml
@@ -19,7 +21,7 @@ from .errors import ConfigError
 
 __all__ = [
     'flatten', 'load_params_files', 'node_params', 'settings_from_params',
-    'field_kind', 'check_range', 'check_finite', 'build_settings',
+    'field_kind', 'check_range', 'check_finite', 'build_settings', 'parse_number',
 ]
 
 _WILDCARDS = ('/**', '**')
@@ -79,8 +81,20 @@ def node_params(nodes: Mapping[str, Mapping[str, Any]], node: str) -> dict[str, 
     return merged
 
 
+#: A decimal number as ROS 2 reads one in a params file (``1.5e5``, which YAML 1.1 and so
+#: PyYAML take for a string, included).
+_NUMBER = re.compile(r'[-+]?(\d+\.?\d*|\.\d+)([eE][-+]?\d+)?')
+
+
+def parse_number(text: str) -> float | None:
+    """``text`` as a float if it is a decimal number (``1.5e5``, ``-2``, ``.5``), else None."""
+    return float(text) if _NUMBER.fullmatch(text.strip()) else None
+
+
 def _coerce(field: str, value: Any, kind: type) -> Any:
     if kind is float:
+        if isinstance(value, str) and parse_number(value) is not None:
+            return parse_number(value)                 # 1.5e5: a number for ROS too
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise ConfigError(field, f'expected a number, got {value!r}')
         return float(value)
@@ -107,12 +121,13 @@ def _coerce(field: str, value: Any, kind: type) -> Any:
 
 
 def settings_from_params(cls: type, params: Mapping[str, Any], prefix: str = '',
-                         strict: bool = True) -> Any:
+                         strict: bool = True, owner: str | None = None) -> Any:
     """Build the frozen settings dataclass ``cls`` from flat parameters.
 
     Field ``f`` is read from ``prefix + f``; absent fields keep their defaults. With
     ``strict``, a parameter under ``prefix`` that ``cls`` does not know is refused (a typo
-    in a YAML file must not be silently ignored). The result is validated.
+    in a YAML file must not be silently ignored), naming ``owner`` (the node) and the
+    closest known names. The result is validated.
     """
     known = {f.name: f for f in dataclasses.fields(cls)}
     values: dict[str, Any] = {}
@@ -122,7 +137,9 @@ def settings_from_params(cls: type, params: Mapping[str, Any], prefix: str = '',
         short = name[len(prefix):]
         if short not in known:
             if strict and '.' not in short:
-                raise ConfigError(name, f'unknown parameter for {cls.__name__}')
+                close = difflib.get_close_matches(short, known, n=2)
+                hint = f' (did you mean {" or ".join(close)}?)' if close else ''
+                raise ConfigError(name, f'no such parameter of {owner or cls.__name__}{hint}')
             continue
         kind = field_kind(known[short])
         values[short] = _coerce(name, value, kind)
@@ -169,4 +186,7 @@ def build_settings(cls: type, nodes: Mapping[str, Mapping[str, Any]], node: str,
     merged = {k: v for k, v in nodes.get('/**', {}).items() if k in names}
     own = nodes.get(node, {})
     merged.update({k: v for k, v in own.items() if k.startswith(prefix)})
-    return settings_from_params(cls, merged, prefix)
+    try:
+        return settings_from_params(cls, merged, prefix, owner=node)
+    except ConfigError as exc:             # name the node, as --set and ros2 param do
+        raise ConfigError(f'{node}:{exc.field}', exc.reason) from None

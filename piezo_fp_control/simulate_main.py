@@ -17,6 +17,7 @@ import time
 import numpy as np
 import yaml
 
+from .config import parse_number
 from .errors import ConfigError, IdentificationError
 from .hysteresis import load_weights, model_from_params, save_weights
 from .metrics import figure_failures
@@ -32,7 +33,11 @@ def build_parser() -> argparse.ArgumentParser:
         description='Run the force-position switching experiment in one process: identify '
                     'the PI hysteresis model on the simulated stage, check the open-loop '
                     'compensation, run approach / loading / hold / unloading / retraction, '
-                    'and write the figures.')
+                    "print the figures beside the paper's and write them to summary.json "
+                    '(with series.npz, pi_weights.yaml, identification.npz). '
+                    'The plots are drawn by stage_report --series DIR/series.npz.',
+        epilog='exit status: 0 a completed cycle within the bars, 3 otherwise (the reason is '
+               'printed), 2 bad input')
     ap.add_argument('--out', default='out/sim', metavar='DIR',
                     help='output directory for series.npz, summary.json, pi_weights.yaml '
                          '(default: %(default)s)')
@@ -47,20 +52,34 @@ def build_parser() -> argparse.ArgumentParser:
                          'running the identification')
     ap.add_argument('--seed', type=int, help='override the stage noise seed')
     ap.add_argument('--set', action='append', default=[], metavar='NODE:NAME=VALUE',
-                    help='override one parameter, e.g. cell_task:hold_s=2.0 (YAML value)')
+                    help='override one parameter, e.g. cell_task:hold_s=2.0 (a YAML value; '
+                         '1.5e5 is a number, as in a ROS params file)')
     ap.add_argument('--no-progress', action='store_true',
                     help='no progress bar (it is shown only on a terminal anyway)')
     ap.add_argument('--quiet', action='store_true', help='print only errors')
     return ap
 
 
+#: The nodes whose parameters ``simulate`` uses.
+NODES = ('nanocube_sim', 'pi_compensator', 'fp_controller', 'cell_task', 'pi_identify')
+
+
 def _overrides(items: list[str], seed: int | None) -> dict:
     out = {}
     for item in items:
         key, sep, value = item.partition('=')
-        if not sep or ':' not in key:
+        node, colon, name = key.partition(':')
+        if not sep or not colon or not name:
             raise ConfigError('--set', f'expected NODE:NAME=VALUE, got {item!r}')
-        out[key] = yaml.safe_load(value)
+        if node not in NODES:
+            raise ConfigError(f'--set {key}', f'no node {node!r} (nodes: {", ".join(NODES)})')
+        try:
+            parsed = yaml.safe_load(value)
+        except yaml.YAMLError:
+            raise ConfigError(f'--set {key}', f'not a YAML value: {value!r}') from None
+        if isinstance(parsed, str) and parse_number(parsed) is not None:
+            parsed = parse_number(parsed)          # 1.5e5 (a string for YAML 1.1)
+        out[key] = parsed
     if seed is not None:
         out['nanocube_sim:seed'] = seed
     return out

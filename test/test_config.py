@@ -50,7 +50,7 @@ def test_wrong_layout(tmp_path):
 def test_unknown_parameter_is_refused(config_files, tmp_path):
     extra = write(tmp_path, 'z.yaml', 'fp_controller:\n  ros__parameters:\n'
                   '    lamda_1_per_s: 3.0\n')
-    with pytest.raises(ConfigError, match='lamda_1_per_s: unknown parameter'):
+    with pytest.raises(ConfigError, match='lamda_1_per_s: no such parameter of fp_controller'):
         load_config(config_files + [extra])
 
 
@@ -86,3 +86,28 @@ def test_error_message_names_field_and_bound():
         ControllerParams(lambda_2_per_s2=-3.0).validate()
     assert info.value.field == 'lambda_2_per_s2'
     assert '> 0' in str(info.value)
+
+
+@pytest.mark.parametrize('text, value', [('1.5e-4', 1.5e-4), ('2e-4', 2e-4), ('-1E-4', -1e-4)])
+def test_exponent_without_a_dot_is_a_number_as_in_ros(config_files, tmp_path, text, value):
+    """YAML 1.1 (PyYAML) reads 2e-4 as a string; ROS 2's params parser as a double."""
+    extra = write(tmp_path, 'z.yaml', 'nanocube_sim:\n  ros__parameters:\n'
+                  f'    object_position_m: {text}\n')
+    assert load_config(config_files + [extra]).stage.object_position_m == value
+
+
+def test_a_number_is_still_refused_where_an_integer_is_wanted(config_files, tmp_path):
+    extra = write(tmp_path, 'z.yaml', 'fp_controller:\n  ros__parameters:\n'
+                  '    debounce_samples: 1e0\n')
+    with pytest.raises(ConfigError, match='debounce_samples: expected an integer'):
+        load_config(config_files + [extra])
+
+
+def test_errors_name_the_node_not_the_class(config_files):
+    with pytest.raises(ConfigError) as info:
+        load_config(config_files, {'fp_controller:eta2_n': 1})
+    text = str(info.value)
+    assert text.startswith('fp_controller:eta2_n: no such parameter of fp_controller')
+    assert 'eta_2_n' in text and 'ControllerParams' not in text
+    with pytest.raises(ConfigError, match=r'^cell_task:hold_s: must be > 0'):
+        load_config(config_files, {'cell_task:hold_s': -1.0})

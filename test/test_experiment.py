@@ -227,3 +227,36 @@ def test_simulate_exits_3_on_an_unreachable_force(simulated, tmp_path, capsys):
     assert s['cycle_completed'] is False
     assert s['outcome'].startswith('aborted: force not reachable (')
     assert 'force not reachable' in capsys.readouterr().err
+
+
+@pytest.mark.parametrize('item, key, value', [
+    ('nanocube_sim:object_stiffness_n_per_m=1.5e5', 'nanocube_sim:object_stiffness_n_per_m',
+     1.5e5),
+    ('cell_task:hold_s=2', 'cell_task:hold_s', 2),
+    ('fp_controller:eta_2_n=1.0', 'fp_controller:eta_2_n', 1.0),
+])
+def test_set_reads_numbers_as_ros_does(item, key, value):
+    from piezo_fp_control.simulate_main import _overrides
+    got = _overrides([item], None)[key]
+    assert got == value and type(got) is type(value)
+
+
+@pytest.mark.parametrize('item, words', [
+    ('fp_controller:eta2_n=1', 'fp_controller:eta2_n: no such parameter of fp_controller '
+                               '(did you mean eta_2_n'),
+    ('fp_control:eta_2_n=1', "no node 'fp_control'"),
+    ('eta_2_n=1', 'expected NODE:NAME=VALUE'),
+])
+def test_set_errors_name_the_node(tmp_path, capsys, item, words):
+    assert main(['--out', str(tmp_path), '--set', item]) == 2
+    err = capsys.readouterr().err
+    assert words in err and 'Params' not in err and err.count('\n') == 1
+
+
+def test_help_promises_what_simulate_writes(capsys):
+    with pytest.raises(SystemExit):
+        main(['--help'])
+    text = ' '.join(capsys.readouterr().out.split())
+    assert 'summary.json' in text and 'stage_report' in text
+    assert 'write the figures.' not in text
+
