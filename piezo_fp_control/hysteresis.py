@@ -38,7 +38,7 @@ from .errors import ConfigError, IdentificationError
 __all__ = [
     'play_operator', 'PlayBank', 'PIModel', 'DeadZoneMap', 'ModifiedPI', 'InverseModifiedPI',
     'IdentificationResult', 'identify', 'default_thresholds', 'homed_memory', 'save_weights',
-    'load_weights',
+    'load_weights', 'model_params',
 ]
 
 
@@ -462,13 +462,7 @@ def identify(v: Sequence[float], y: Sequence[float], v_min: float, v_max: float,
 def save_weights(path: str, model: ModifiedPI, node: str = 'pi_compensator',
                  extra: dict | None = None) -> None:
     """Write the model as a ROS 2 params YAML that ``pi_compensator`` loads."""
-    params = {
-        'pi.thresholds_v': [float(x) for x in model.pi.thresholds],
-        'pi.weights_m_per_v': [float(x) for x in model.pi.weights],
-        'pi.offset_m': float(model.pi.offset),
-        'pi.deadzone_breakpoints_m': [float(x) for x in model.shape.d],
-        'pi.deadzone_slopes': [float(x) for x in model.shape.s],
-    }
+    params = model_params(model)
     if extra:
         params.update(extra)
     nested: dict = {}
@@ -478,6 +472,17 @@ def save_weights(path: str, model: ModifiedPI, node: str = 'pi_compensator',
     with open(path, 'w', encoding='utf-8') as handle:
         handle.write('# PI hysteresis weights identified by piezo_fp_control (SI units).\n')
         yaml.safe_dump({node: {'ros__parameters': nested}}, handle, sort_keys=False)
+
+
+def model_params(model: ModifiedPI) -> dict:
+    """The model as flat ``pi.*`` parameters (:data:`WEIGHT_PARAMS`)."""
+    return {
+        'pi.thresholds_v': [float(x) for x in model.pi.thresholds],
+        'pi.weights_m_per_v': [float(x) for x in model.pi.weights],
+        'pi.offset_m': float(model.pi.offset),
+        'pi.deadzone_breakpoints_m': [float(x) for x in model.shape.d],
+        'pi.deadzone_slopes': [float(x) for x in model.shape.s],
+    }
 
 
 #: The parameters that hold an identified model (``pi_compensator`` declares them).

@@ -8,6 +8,7 @@ five-phase cycle. Writes ``series.npz``, ``summary.json``, ``pi_weights.yaml`` a
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import os
@@ -19,8 +20,9 @@ import yaml
 
 from .config import parse_number
 from .errors import ConfigError, IdentificationError
-from .hysteresis import load_weights, model_from_params, save_weights
+from .hysteresis import load_weights, model_from_params, model_params, save_weights
 from .metrics import figure_failures
+from .provenance import effective_params, provenance
 from .simulation import load_config, open_loop_check, run_experiment, run_identification
 
 __all__ = ['main', 'build_parser']
@@ -34,7 +36,7 @@ def build_parser() -> argparse.ArgumentParser:
                     'the PI hysteresis model on the simulated stage, check the open-loop '
                     'compensation, run approach / loading / hold / unloading / retraction, '
                     "print the figures beside the paper's and write them to summary.json "
-                    '(with series.npz, pi_weights.yaml, identification.npz). '
+                    '(with series.npz, params.yaml, pi_weights.yaml, identification.npz). '
                     'The plots are drawn by stage_report --series DIR/series.npz.',
         epilog='exit status: 0 a completed cycle within the bars, 3 otherwise (the reason is '
                'printed), 2 bad input')
@@ -163,6 +165,9 @@ def main(argv: list[str] | None = None) -> int:
         summary.update(fit)
         summary.update({f'openloop_{k}': v for k, v in ol.items()})
         summary['total_wall_time_s'] = time.perf_counter() - t0
+        params = effective_params(dataclasses.replace(cfg, weights=model_params(model)))
+        summary['provenance'] = provenance(params, cfg.stage.seed)
+        save_params(os.path.join(args.out, 'params.yaml'), params)
         np.savez(os.path.join(args.out, 'series.npz'), **series)
         with open(os.path.join(args.out, 'summary.json'), 'w', encoding='utf-8') as handle:
             json.dump(_clean(summary), handle, indent=2)
@@ -180,6 +185,25 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print('simulate: interrupted', file=sys.stderr)
         return 130
+
+
+def save_params(path: str, nodes: dict) -> None:
+    """The run's effective parameters as a params file (``--params-file`` reruns it with the
+    same weights, without identifying).
+    """
+    doc = {}
+    for node, values in nodes.items():
+        nested: dict = {}
+        for key, value in values.items():
+            head, dot, tail = key.partition('.')
+            if dot:
+                nested.setdefault(head, {})[tail] = value
+            else:
+                nested[key] = value
+        doc[node] = {'ros__parameters': nested}
+    with open(path, 'w', encoding='utf-8') as handle:
+        handle.write("# Every node's effective parameters in this run (SI units).\n")
+        yaml.safe_dump(doc, handle, sort_keys=True)
 
 
 def _clean(obj):

@@ -260,3 +260,23 @@ def test_help_promises_what_simulate_writes(capsys):
     assert 'summary.json' in text and 'stage_report' in text
     assert 'write the figures.' not in text
 
+
+def test_summary_says_where_it_comes_from_and_reruns_from_its_params(simulated, tmp_path):
+    """Provenance: version, commit, libraries, seed, the parameters' hash; params.yaml (with
+    the weights) reruns the same experiment, same hash, same figures."""
+    out, s = simulated
+    prov = s['provenance']
+    for key in ('version', 'git_commit', 'git_dirty', 'seed', 'params_sha256'):
+        assert key in prov, key
+    assert set(prov['versions']) == {'python', 'rclpy', 'numpy', 'scipy', 'rosbags'}
+    assert prov['versions']['numpy'] == f'numpy {np.__version__}'
+    assert prov['seed'] == 7 and len(prov['params_sha256']) == 64
+    assert main(['--out', str(tmp_path), '--quiet', '--params-file',
+                 str(out / 'params.yaml')]) == 0
+    again = json.loads((tmp_path / 'summary.json').read_text())
+    assert again['provenance']['params_sha256'] == prov['params_sha256']
+    assert again['position_error_max_m'] == s['position_error_max_m']
+    assert main(['--out', str(tmp_path), '--quiet', '--params-file', str(out / 'params.yaml'),
+                 '--seed', '8']) in (0, 3)
+    other = json.loads((tmp_path / 'summary.json').read_text())['provenance']
+    assert other['seed'] == 8 and other['params_sha256'] != prov['params_sha256']

@@ -19,7 +19,10 @@ from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Header
 
+from ..config import load_params_files
+from ..errors import ConfigError
 from ..metrics import assemble_series, compute_summary
+from ..provenance import provenance
 from ..supervisor import Phase
 from .common import declare_extra, run_nodes, SAMPLE_QOS
 from .messages import from_stamp, stamp_ns
@@ -50,6 +53,9 @@ class RunMonitor(Node):
                                   20000.0)
         self.timeout_s = declare_extra(self, 'timeout_s', 600.0, 'give up after this long '
                                        '(wall) [s]', 1.0, 1e6)
+        self.params_file = declare_extra(self, 'parameters_file', '', "the run's parameters "
+                                         'for the provenance ("": output_dir/bag/params.yaml, '
+                                         "the recorder's, if it is there)")
         self.data = {k: {} for k in ('truth', 'pos', 'force', 'state', 'effort', 'volt')}
         self.events: list[tuple[float, str]] = []
         self.t_done = None
@@ -162,11 +168,22 @@ class RunMonitor(Node):
                        loop_events=self.loop_events,
                        stage_loop=self.stage_loop,
                        samples_incomplete=self.incomplete)
+        summary['provenance'] = provenance(self._run_parameters())
         os.makedirs(self.out, exist_ok=True)
         np.savez(os.path.join(self.out, 'series.npz'), **series)
         with open(os.path.join(self.out, 'summary.json'), 'w', encoding='utf-8') as handle:
             json.dump(summary, handle, indent=2)
         self.get_logger().info(f'wrote {self.out}/summary.json ({series["t_s"].size} samples)')
+
+
+    def _run_parameters(self) -> dict | None:
+        """Every node's parameters as the recorder saved them (None if it did not)."""
+        path = self.params_file or os.path.join(self.out, 'bag', 'params.yaml')
+        try:
+            return load_params_files([path]) if os.path.isfile(path) else None
+        except ConfigError as exc:
+            self.get_logger().warning(f'provenance without the parameters: {exc}')
+            return None
 
 
 def main(args=None) -> int:
