@@ -103,21 +103,26 @@ def assemble_series(data: dict, events: list, t_done_ns: int | None) -> tuple[di
     """The columns of :data:`SERIES_FIELDS` from samples keyed by stamp (ns).
 
     ``data`` maps 'truth' (x, v, F, H), 'pos', 'force', 'effort', 'volt' (floats) and
-    'state' (the :data:`STATE_NAMES` values) to ``{stamp_ns: value}``. Samples after
-    ``t_done_ns`` or missing from a stream are left out; returns (series, samples left out).
+    'state' (the :data:`STATE_NAMES` values) to ``{stamp_ns: value}``. The samples are those
+    the controller processed (its 'state'; a real-time controller may skip some). Samples
+    after ``t_done_ns`` or missing from the stage's or the controller's streams are left out;
+    a voltage the compensator skipped (real time: it answers only the newest effort) is NaN.
+    Returns (series, samples left out).
     """
     idx = {n: i for i, n in enumerate(STATE_NAMES)}
     end = max(data['state'] or [0]) if t_done_ns is None else t_done_ns
     candidates = [k for k in data['state'] if k <= end]
-    keys = sorted(k for k in candidates if all(k in d for d in data.values()))
+    needed = [d for name, d in data.items() if name != 'volt']
+    keys = sorted(k for k in candidates if all(k in d for d in needed))
+    nan = float('nan')
     rows = []
     for k in keys:
         x, v, f, h = data['truth'][k]
         s = data['state'][k]
         rows.append((k * 1e-9, 0.0, s[idx['mode']], x, v, f, data['pos'][k], data['force'][k],
                      s[idx['x_ref']], s[idx['v_ref']], s[idx['f_ref']], s[idx['x_hat']],
-                     s[idx['v_hat']], data['effort'][k], data['volt'][k], h, s[idx['s_p']],
-                     s[idx['s_f']]))
+                     s[idx['v_hat']], data['effort'][k], data['volt'].get(k, nan), h,
+                     s[idx['s_p']], s[idx['s_f']]))
     table = np.array(rows, dtype=float).reshape(-1, len(SERIES_FIELDS))
     series = {name: table[:, i].copy() for i, name in enumerate(SERIES_FIELDS)}
     series['phase'] = phase_series(series['t_s'], events)
@@ -204,8 +209,8 @@ def compute_summary(s: Mapping[str, np.ndarray], f_p2f_n: float, f_d_n: float,
         at_switch[k:k + 2] = True
     elsewhere = in_cycle & ~at_switch
     elsewhere[:1] = False
-    out['voltage_step_at_switch_max_v'] = float(np.max(dv[at_switch])) if sw.size else 0.0
-    out['voltage_step_elsewhere_p99_v'] = float(np.percentile(dv[elsewhere], 99)) \
+    out['voltage_step_at_switch_max_v'] = float(np.nanmax(dv[at_switch])) if sw.size else 0.0
+    out['voltage_step_elsewhere_p99_v'] = float(np.nanpercentile(dv[elsewhere], 99)) \
         if np.any(elsewhere) else float('nan')
     out['peak_force_n'] = float(np.max(f_true)) if t.size else float('nan')
     out['phases_seen'] = sorted({Phase(int(p)).name for p in np.unique(phase)})
