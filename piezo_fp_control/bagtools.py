@@ -14,9 +14,10 @@ import sys
 
 import numpy as np
 
-from .metrics import assemble_series, compute_summary, STATE_NAMES
+from .metrics import assemble_series, STATE_NAMES
 
-__all__ = ['restore_bag', 'read_series', 'bag_counts', 'restore_main', 'STATE_NAMES']
+__all__ = ['restore_bag', 'read_series', 'read_run', 'bag_counts', 'restore_main',
+           'STATE_NAMES']
 
 def _typestore():
     from rosbags.typesys import get_typestore, Stores
@@ -119,11 +120,20 @@ def bag_counts(bag: str | os.PathLike) -> dict[str, int]:
 
 def read_series(bag: str | os.PathLike) -> tuple[dict[str, np.ndarray], list]:
     """The run's series (the columns of ``simulate``) and phase events from a bag."""
+    run = read_run(bag)
+    return run['series'], run['events']
+
+
+def read_run(bag: str | os.PathLike) -> dict:
+    """A recorded run: ``series`` (the columns of ``simulate``), phase ``events``,
+    ``samples_incomplete`` (samples some stream lost), and where the bag has them (the
+    sequencer's ``outcome``, the stage's ``loop_status``) ``outcome`` and ``loop_events``.
+    """
     from rosbags.rosbag2 import Reader
     store = _typestore()
     data: dict[str, dict[int, object]] = {k: {} for k in
                                          ('truth', 'pos', 'force', 'state', 'effort', 'volt')}
-    events = []
+    events, loop_events, outcomes = [], [], []
     names = {'ground_truth/joint_states': 'truth', 'position': 'pos', 'force': 'force',
              'controller_state': 'state', 'control_effort': 'effort', 'voltage': 'volt'}
     with Reader(bag) as reader:
@@ -134,12 +144,17 @@ def read_series(bag: str | os.PathLike) -> tuple[dict[str, np.ndarray], list]:
         for conn, stamp, raw in reader.messages():
             rel = conn.topic[len(ns):] if conn.topic.startswith(ns) else conn.topic
             key = names.get(rel)
-            if rel == 'phase':
+            if rel in ('phase', 'outcome', 'loop_status'):
                 msg = store.deserialize_cdr(raw, conn.msgtype)
                 t = msg.stamp.sec + msg.stamp.nanosec * 1e-9
-                name = msg.frame_id.upper()
-                if name != 'IDLE' and (not events or events[-1] != (t, name)):
-                    events.append((t, name))
+                if rel == 'outcome':
+                    outcomes.append(msg.frame_id)
+                elif rel == 'loop_status':
+                    loop_events.append([t, msg.frame_id])
+                else:
+                    name = msg.frame_id.upper()
+                    if name != 'IDLE' and (not events or events[-1] != (t, name)):
+                        events.append((t, name))
                 continue
             if key is None:
                 continue
@@ -156,17 +171,13 @@ def read_series(bag: str | os.PathLike) -> tuple[dict[str, np.ndarray], list]:
                 value = list(msg.position)
             data[key][stamp] = value
     done = [t for t, n in events if n == 'DONE']
-    series, _ = assemble_series(data, events, int(round(done[0] * 1e9)) if done else None)
-    return series, events
-
-
-def summary_from_series(series, events, f_p2f_n: float, f_d_n: float, rate_hz: float) -> dict:
-    """The summary of a recorded run (the keys of ``simulate``)."""
-    s = compute_summary(series, f_p2f_n, f_d_n, 1.0 / rate_hz)
-    s['sim_time_s'] = float(series['t_s'].size / rate_hz)
-    s['phase_events'] = [[t, n] for t, n in events]
-    s['cycle_completed'] = any(n == 'RETRACT' for _, n in events)
-    return s
+    series, lost = assemble_series(data, events, int(round(done[0] * 1e9)) if done else None)
+    run = {'series': series, 'events': events, 'samples_incomplete': lost}
+    if outcomes:
+        run['outcome'] = outcomes[0] or 'aborted: no outcome from cell_task'
+    if loop_events:
+        run['loop_events'] = loop_events
+    return run
 
 
 def restore_main(argv: list[str] | None = None) -> int:

@@ -1,18 +1,30 @@
-"""``stage_report``: figures and summary of a run, from its bag or from ``simulate``'s output.
+"""``stage_report``: figures, summary and a page of a run, from its bag or from ``simulate``.
 
-Figures (PNG and SVG, um and mN on the axes, phases and force mode shaded), after the
-paper's Fig. 9 and 10:
+Figures (PNG and SVG, um and mN on the axes), after the paper's Fig. 9 and 10; each carries
+a caption that says what is drawn:
 
-* ``position``: position and its reference vs time;
-* ``force``: contact force and its reference vs time;
-* ``errors``: position tracking error (free motion) and force error (contact);
-* ``hysteresis``: voltage -> displacement before compensation (identification data) and
-  commanded -> actual displacement after it (the experiment).
+* ``position``: the position and its reference (in position mode only; in force mode the
+  controller's tracker, which follows the actual position, is drawn as what it is);
+* ``force``: the contact force (true and sensor) and its reference in force mode;
+* ``errors``: e = reference - actual, position (position mode) and force (force mode), true
+  and measured; dotted lines where a play operator of the compensator's model engages;
+* ``hysteresis``: voltage -> displacement before compensation (identification data), and
+  desired -> actual displacement of the open-loop compensated stage on a trajectory the fit
+  did not see, on the same displacement axis, labelled with its residual.
+
+``report/index.html`` shows them with the summary table, the run's parameters and
+provenance; ``report/summary.json`` holds every key of ``summary.json`` that a run's record
+can give. The run's parameters (F_P2F, F_d, the rate, the nominal stiffness, the weights
+and the stage for the open-loop check) come from its ``params.yaml`` (``bag/params.yaml``,
+or the one ``simulate`` writes beside ``series.npz``); an option given on the command line
+overrides it.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
+import html
 import json
 import math
 import os
@@ -23,25 +35,58 @@ import numpy as np
 from .metrics import compute_summary
 from .supervisor import Mode, Phase
 
-__all__ = ['main', 'make_figures', 'load_run']
+__all__ = ['main', 'make_figures', 'load_run', 'write_index', 'NOT_FROM_BAG']
 
 PHASE_COLOURS = {Phase.APPROACH: '#dbe9f6', Phase.LOADING: '#fde4cf', Phase.HOLD: '#f9d3d3',
-                 Phase.UNLOADING: '#e6dbf3', Phase.RETRACT: '#d9f0d9'}
+                 Phase.UNLOADING: '#e6dbf3', Phase.RETRACT: '#d9f0d9', Phase.ABORT: '#eeeeee'}
+
+#: Keys of a run's ``summary.json`` that its record (a bag) cannot give: the wall clock of
+#: the run, the identification (another run), the processes' own provenance, the stage's
+#: loop counters at the moment the monitor wrote.
+NOT_FROM_BAG = ('wall_time_s', 'realtime_factor', 'total_wall_time_s', 'pi_fit_rms_pct',
+                'pi_fit_max_pct', 'pi_fit_classical_rms_pct', 'pi_fit_classical_max_pct',
+                'openloop_compensated_max_pct', 'openloop_compensated_rms_pct',
+                'openloop_uncompensated_max_pct', 'openloop_uncompensated_rms_pct',
+                'voltage_clamps', 'stage_loop')
+
+CAPTION_SHADE = ('Shading: the phases (named above the plot). Black bar along the bottom: '
+                 'force control (from the P2F switch to the F2P switch).')
 
 
-def load_run(bag: str | None, series_path: str | None):
-    """(series, events) from a bag or a series.npz (+ summary.json beside it)."""
+def load_run(bag: str | None, series_path: str | None) -> dict:
+    """The run: ``series``, ``events`` and, where the record has them, ``outcome``,
+    ``loop_events``, ``samples_incomplete``, and ``params`` (its params.yaml).
+    """
+    from .config import load_params_files
     if bag:
-        from .bagtools import read_series
-        return read_series(bag)
-    data = np.load(series_path)
-    series = {k: data[k] for k in data.files}
-    events = []
-    summary = os.path.join(os.path.dirname(os.path.abspath(series_path)), 'summary.json')
-    if os.path.exists(summary):
-        with open(summary, encoding='utf-8') as handle:
-            events = [tuple(e) for e in json.load(handle).get('phase_events', [])]
-    return series, events
+        from .bagtools import read_run
+        run = read_run(bag)
+        params_path = os.path.join(bag, 'params.yaml')
+    else:
+        data = np.load(series_path)
+        run = {'series': {k: data[k] for k in data.files}, 'events': []}
+        here = os.path.dirname(os.path.abspath(series_path))
+        summary = os.path.join(here, 'summary.json')
+        if os.path.exists(summary):
+            with open(summary, encoding='utf-8') as handle:
+                saved = json.load(handle)
+            run['events'] = [tuple(e) for e in saved.get('phase_events', [])]
+            for key in ('outcome', 'loop_events', 'samples_incomplete'):
+                if key in saved:
+                    run[key] = saved[key]
+        params_path = os.path.join(here, 'params.yaml')
+    run['params'] = load_params_files([params_path]) if os.path.isfile(params_path) else None
+    run['params_path'] = params_path if run['params'] else None
+    return run
+
+
+def _param(params, node: str, name: str):
+    if not params:
+        return None
+    for section in (node, '/**'):
+        if name in params.get(section, {}):
+            return params[section][name]
+    return None
 
 
 def _shade(ax, series, events, label: bool):
@@ -71,81 +116,246 @@ def _save(fig, out: str, name: str) -> list[str]:
     return paths
 
 
-def make_figures(series, events, out: str, identification=None, stiffness=1.75e5) -> list[str]:
-    """Write the four figures into ``out``; returns their paths."""
+def _caption(fig, text: str, y: float = -0.02) -> None:
+    import textwrap
+    fig.text(0.01, y, textwrap.fill(text, 150), ha='left', va='top', fontsize=7.5,
+             color='0.25')
+
+
+def engagements(voltage: np.ndarray, thresholds: np.ndarray) -> np.ndarray:
+    """Sample indices where a play operator (threshold > 0) starts to move again after a
+    reversal: there the model's slope changes, and the position error steps.
+    """
+    from .hysteresis import PlayBank
+    r = np.asarray(thresholds, dtype=float)
+    r = r[r > 0]
+    if voltage.size < 2 or not r.size:
+        return np.zeros(0, dtype=int)
+    z = PlayBank(r, float(voltage[0])).run(voltage)
+    moving = np.abs(np.diff(z, axis=0)) > 1e-9
+    starts = moving[1:] & ~moving[:-1]
+    return np.flatnonzero(np.any(starts, axis=1)) + 2
+
+
+def make_figures(series, events, out: str, identification=None, openloop=None,
+                 thresholds=None) -> list[str]:
+    """Write the four figures into ``out``; returns their paths.
+
+    ``identification``: (voltages, positions) of the identification; ``openloop``: the
+    traces of :func:`.open_loop_check` (desired, compensated, span); ``thresholds``: the
+    compensator model's play thresholds (V), to mark where an operator engages.
+    """
     import matplotlib
     matplotlib.use('Agg')
     import matplotlib.pyplot as plt
     os.makedirs(out, exist_ok=True)
     t = series['t_s']
+    pos_mode = series['mode'] == Mode.POSITION
+    force_mode = series['mode'] == Mode.FORCE
     paths = []
-    note = 'shaded: phases; black bar: force control'
 
-    fig, ax = plt.subplots(figsize=(9, 3.6))
+    def legend_below(fig, ax, ncol):
+        ax.legend(loc='upper center', bbox_to_anchor=(0.5, -0.16), ncol=ncol, fontsize=8,
+                  frameon=False)
+
+    fig, ax = plt.subplots(figsize=(9, 3.8))
     _shade(ax, series, events, True)
     ax.plot(t, series['x_true_m'] * 1e6, 'C0', lw=1.4, label='position (true)')
-    ax.plot(t, series['x_ref_m'] * 1e6, 'C3--', lw=1.0, label='reference')
+    ax.plot(t, np.where(pos_mode, series['x_ref_m'] * 1e6, np.nan), 'C3--', lw=1.0,
+            label='position reference (position mode)')
+    ax.plot(t, np.where(force_mode, series['x_ref_m'] * 1e6, np.nan), ':', color='C1',
+            lw=1.3, zorder=3, label='tracker (force mode: follows the position, not a '
+            'reference)')
     ax.set(xlabel='time [s]', ylabel='position [µm]', xlim=(t[0], t[-1]))
-    ax.legend(loc='lower center', fontsize=8, title=note, title_fontsize=7)
     ax.grid(alpha=0.3)
+    legend_below(fig, ax, 3)
+    _caption(fig, CAPTION_SHADE + ' In force mode the position is not controlled: the '
+             'controller keeps a tracker of the measured position (from which the '
+             'switch-back spline starts), drawn dotted.', y=-0.08)
     paths += _save(fig, out, 'position')
     plt.close(fig)
 
-    fig, ax = plt.subplots(figsize=(9, 3.6))
+    fig, ax = plt.subplots(figsize=(9, 3.8))
     _shade(ax, series, events, True)
-    ax.plot(t, series['f_meas_n'] * 1e3, color='0.6', lw=0.5, label='force (sensor)')
+    ax.plot(t, series['f_meas_n'] * 1e3, color='0.65', lw=0.5, label='force (sensor, tared)')
     ax.plot(t, series['f_true_n'] * 1e3, 'C0', lw=1.4, label='force (true)')
-    contact = np.isin(series['phase'], (Phase.LOADING, Phase.HOLD, Phase.UNLOADING))
-    ref = np.where(contact & (series['mode'] == Mode.FORCE), series['f_ref_n'] * 1e3, np.nan)
-    ax.plot(t, ref, 'C3--', lw=1.0, label='reference')
+    ax.plot(t, np.where(force_mode, series['f_ref_n'] * 1e3, np.nan), 'C3--', lw=1.0,
+            label='force reference (force mode)')
     ax.set(xlabel='time [s]', ylabel='force [mN]', xlim=(t[0], t[-1]))
-    ax.legend(loc='upper left', fontsize=8, title=note, title_fontsize=7)
     ax.grid(alpha=0.3)
+    legend_below(fig, ax, 3)
+    _caption(fig, CAPTION_SHADE + ' The sensor trace shows its 1/320 N resolution and noise.',
+             y=-0.08)
     paths += _save(fig, out, 'force')
     plt.close(fig)
 
-    fig, (a1, a2) = plt.subplots(2, 1, figsize=(9, 5.4), sharex=True)
-    free = np.isin(series['phase'], (Phase.APPROACH, Phase.RETRACT)) & \
-        (series['mode'] == Mode.POSITION)
-    hold = np.isin(series['phase'], (Phase.LOADING, Phase.HOLD, Phase.UNLOADING)) & \
-        (series['mode'] == Mode.FORCE)
+    fig, (a1, a2) = plt.subplots(2, 1, figsize=(9, 6.0), sharex=True)
     for ax in (a1, a2):
         _shade(ax, series, events, ax is a1)
         ax.grid(alpha=0.3)
-    a1.plot(t, np.where(free, (series['x_ref_m'] - series['x_true_m']) * 1e6, np.nan), 'C0',
-            lw=0.8)
-    a1.set(ylabel='position error [µm]')
-    a2.plot(t, np.where(hold, (series['f_ref_n'] - series['f_true_n']) * 1e3, np.nan), 'C1',
-            lw=0.8)
-    a2.set(xlabel='time [s]', ylabel='force error [mN]', xlim=(t[0], t[-1]))
+    steps = engagements(series['voltage_v'], thresholds) if thresholds is not None else []
+    for k in steps:
+        if pos_mode[k]:
+            a1.axvline(t[k], color='C2', ls=':', lw=0.8, zorder=1)
+    a1.plot(t, np.where(pos_mode, (series['x_ref_m'] - series['x_meas_m']) * 1e6, np.nan),
+            color='0.65', lw=0.5, label='measured (sensor)')
+    a1.plot(t, np.where(pos_mode, (series['x_ref_m'] - series['x_true_m']) * 1e6, np.nan),
+            'C0', lw=0.9, label='true')
+    a1.set(ylabel='e = x_ref − x [µm]')
+    a1.set_title('position error in position mode', pad=16)
+    a1.legend(loc='center', fontsize=8)             # over the hold: no position mode there
+    a2.plot(t, np.where(force_mode, (series['f_ref_n'] - series['f_meas_n']) * 1e3, np.nan),
+            color='0.65', lw=0.5, label='measured (sensor)')
+    a2.plot(t, np.where(force_mode, (series['f_ref_n'] - series['f_true_n']) * 1e3, np.nan),
+            'C1', lw=0.9, label='true')
+    a2.set(xlabel='time [s]', ylabel='e = F_ref − F [mN]', xlim=(t[0], t[-1]))
+    a2.set_title('force error in force mode', pad=6)
+    a2.legend(loc='center left', fontsize=8)        # over the approach: no force mode there
+    fig.tight_layout()
+    _caption(fig, 'e = reference − actual; true: against the simulated plant, measured: '
+             'against the sensor. ' + CAPTION_SHADE + ' Green dotted lines: a play operator '
+             "of the compensator's model starts to move after a reversal; the model's slope "
+             'changes there, and the position error steps until the integral takes it up '
+             '(the first step is the start of the approach). '
+             'Force error: largest on the ramps, where the target impedance lags by its '
+             'damping (C_c times the velocity).', y=0.0)
     paths += _save(fig, out, 'errors')
     plt.close(fig)
 
-    fig, (b1, b2) = plt.subplots(1, 2, figsize=(9, 4))
+    fig, (b1, b2) = plt.subplots(1, 2, figsize=(10, 4.2), sharey=True)
     if identification is not None:
         v, y = identification
         ok = np.isfinite(y)
         b1.plot(v[ok], y[ok] * 1e6, 'C0', lw=0.6)
-    b1.set(title='before: voltage → displacement', xlabel='voltage [V]',
-           ylabel='displacement [µm]')
-    cmd = series['effort_n'] / stiffness * 1e6
-    b2.plot(cmd[free], series['x_meas_m'][free] * 1e6, 'C2.', ms=1.5, label='free motion')
-    lo, hi = np.nanmin(cmd[free]) if np.any(free) else 0, np.nanmax(cmd[free]) if \
-        np.any(free) else 1
-    b2.plot([lo, hi], [lo, hi], 'k:', lw=0.8, label='identity')
-    b2.set(title='after: commanded u/K → displacement', xlabel='commanded [µm]',
-           ylabel='displacement [µm]')
-    b2.legend(fontsize=8)
+    b1.set(title='before: voltage → displacement\n(identification data)',
+           xlabel='voltage [V]', ylabel='displacement [µm]')
+    if openloop is not None:
+        desired, actual = openloop['desired_m'] * 1e6, openloop['compensated_m'] * 1e6
+        resid = 100 * np.max(np.abs(actual - desired)) / (openloop['span_m'] * 1e6)
+        b2.plot(desired, actual, 'C2', lw=0.7, label='compensated stage')
+        lo, hi = float(np.min(desired)), float(np.max(desired))
+        b2.plot([lo, hi], [lo, hi], 'k:', lw=0.8, label='identity (no hysteresis)')
+        b2.set_title(f'after: desired → actual displacement, open loop\n(unseen trajectory; '
+                     f'max |actual − desired| = {resid:.2f} % of span)')
+        b2.legend(fontsize=8, loc='upper left')
+    else:
+        b2.text(0.5, 0.5, 'no model and stage parameters (params.yaml) for the open-loop '
+                'check', ha='center', va='center', transform=b2.transAxes, fontsize=8,
+                wrap=True)
+        b2.set_title('after: desired → actual displacement, open loop')
+    b2.set(xlabel='desired displacement [µm]')
+    if identification is not None:
+        b2.set_xlim(b1.get_ylim())
     for ax in (b1, b2):
         ax.grid(alpha=0.3)
     fig.tight_layout()
+    _caption(fig, 'Both panels on the same displacement axis. Before: the stage driven with '
+             'the identification voltages, no compensation. After: the feedforward '
+             'compensator alone (v = H⁻¹(x_d), no feedback) drives the stage along a '
+             'trajectory the fit did not see; the loop that remains is the residual '
+             'hysteresis.', y=0.0)
     paths += _save(fig, out, 'hysteresis')
     plt.close(fig)
     return paths
 
 
+def _fmt(value) -> str:
+    if value is None or (isinstance(value, float) and not math.isfinite(value)):
+        return '–'
+    if isinstance(value, float):
+        return f'{value:.4g}'
+    return html.escape(str(value))
+
+
+def write_index(out: str, summary: dict, params: dict | None, figures: list[str],
+                source: str) -> str:
+    """``out/index.html``: the figures with the summary table, the parameters, provenance."""
+    from .simulate_main import FIGURE_ROWS
+    rows = []
+    for name, unit, scale, paper, measured, true, floor in FIGURE_ROWS:
+        cells = [_fmt(paper)] + [_fmt(summary.get(k) * scale if isinstance(
+            summary.get(k), (int, float)) else None) if k else '–' for k in (measured, true,
+                                                                              floor)]
+        rows.append(f'<tr><td>{html.escape(name)}</td><td>{unit}</td>'
+                    + ''.join(f'<td>{c}</td>' for c in cells) + '</tr>')
+    other = ''.join(f'<tr><td><code>{html.escape(k)}</code></td><td>{_fmt(v)}</td></tr>'
+                    for k, v in summary.items() if not isinstance(v, (dict, list)))
+    captions = {
+        'position': 'Position and its reference. ' + CAPTION_SHADE,
+        'force': 'Contact force, true and measured, and its reference in force mode.',
+        'errors': 'Errors e = reference − actual, true and measured.',
+        'hysteresis': 'Hysteresis before and after compensation (open loop).',
+    }
+    pngs = [os.path.basename(p) for p in figures if p.endswith('.png')]
+    figs = ''.join(f'<figure><img src="{p}" alt="{p}"><figcaption>'
+                   f'{html.escape(captions.get(p[:-4], ""))} (<a href="{p[:-4]}.svg">SVG</a>)'
+                   '</figcaption></figure>' for p in pngs)
+    par = ''
+    for node, values in sorted((params or {}).items()):
+        items = ''.join(f'<tr><td><code>{html.escape(str(k))}</code></td><td>{_fmt(v)}</td>'
+                        '</tr>' for k, v in sorted(values.items()))
+        par += f'<details><summary>{html.escape(node)}</summary><table>{items}</table></details>'
+    prov = html.escape(json.dumps(summary.get('provenance'), indent=1))
+    page = f"""<!DOCTYPE html>
+<html lang="en"><head><meta charset="utf-8"><title>piezo_fp_control run report</title>
+<style>body{{font-family:sans-serif;max-width:1000px;margin:1em auto;padding:0 1em}}
+table{{border-collapse:collapse;margin:0.5em 0}}td,th{{border:1px solid #ccc;padding:2px 8px;
+text-align:right}}td:first-child{{text-align:left}}img{{max-width:100%}}
+figure{{margin:1.5em 0}}figcaption{{font-size:90%;color:#444}}</style></head><body>
+<h1>Run report</h1>
+<p>Source: <code>{html.escape(source)}</code>. Outcome: <b>{_fmt(summary.get("outcome"))}</b>.</p>
+<h2>The figures beside the paper's</h2>
+<p>Measured: against the sensors, as the paper measured. True: against the simulated plant
+(the bars are on these: true ≤ paper, start-up ≤ 50 nm). Noise floor: the largest sensor
+error, max |measured − true|, over the same window.</p>
+<table><tr><th>figure (max)</th><th>unit</th><th>paper</th><th>measured</th><th>true</th>
+<th>noise floor</th></tr>{"".join(rows)}</table>
+{figs}
+<h2>Every figure of the summary</h2><table>{other}</table>
+<h2>The run's parameters</h2>{par or "<p>no params.yaml found</p>"}
+<h2>Provenance</h2><pre>{prov}</pre>
+</body></html>
+"""
+    path = os.path.join(out, 'index.html')
+    with open(path, 'w', encoding='utf-8') as handle:
+        handle.write(page)
+    return path
+
+
+def _openloop(params) -> tuple[dict | None, np.ndarray | None]:
+    """The open-loop check's traces and the model's thresholds from a run's parameters."""
+    if not params or 'pi_compensator' not in params or 'nanocube_sim' not in params:
+        return None, None
+    from .hysteresis import model_from_params
+    from .plant import StageParams
+    from .simulation import open_loop_check
+    known = {f.name for f in dataclasses.fields(StageParams)}
+    merged = dict(params.get('/**', {}))
+    merged.update(params['nanocube_sim'])
+    stage = StageParams(**{k: v for k, v in merged.items() if k in known})
+    weights = {k: v for k, v in params['pi_compensator'].items() if k.startswith('pi.')}
+    try:
+        model = model_from_params(weights, v0=stage.v_min_v)
+    except Exception:                      # no weights there: no open-loop panel
+        return None, None
+    traces: dict = {}
+    open_loop_check(model, stage, traces=traces)
+    return traces, np.asarray(model.pi.thresholds)
+
+
+def _json_clean(obj):
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    if isinstance(obj, dict):
+        return {k: _json_clean(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_json_clean(v) for v in obj]
+    return obj
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point of ``stage_report``."""
+    from .provenance import provenance
     ap = argparse.ArgumentParser(prog='stage_report', description=__doc__.split('\n\n')[0])
     src = ap.add_mutually_exclusive_group(required=True)
     src.add_argument('--bag', help='a bag recorded by stage_recorder')
@@ -153,32 +363,62 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument('--identification', help='identification data (.npz with voltage_v, '
                     'position_m) for the "before" loop')
     ap.add_argument('--out', default='out/report', help='output directory')
-    ap.add_argument('--f-p2f', type=float, default=0.015, help='F_P2F [N]')
-    ap.add_argument('--f-d', type=float, default=0.150, help='F_d [N]')
-    ap.add_argument('--rate', type=float, default=1000.0, help='control rate [Hz]')
-    ap.add_argument('--stiffness', type=float, default=1.75e5,
-                    help="the controller's nominal stiffness [N/m]")
+    ap.add_argument('--f-p2f', type=float, help="F_P2F [N] (default: the run's params.yaml, "
+                    'else 0.015)')
+    ap.add_argument('--f-d', type=float, help="F_d [N] (default: the run's, else 0.150)")
+    ap.add_argument('--rate', type=float, help="control rate [Hz] (default: the run's, else "
+                    '1000)')
     args = ap.parse_args(argv)
     try:
-        series, events = load_run(args.bag, args.series)
+        run = load_run(args.bag, args.series)
+        series, events, params = run['series'], run['events'], run['params']
         if series['t_s'].size == 0:
             raise ValueError('the run holds no complete sample')
+        notes = []
+
+        def setting(given, node, name, default):
+            if given is not None:
+                return given
+            value = _param(params, node, name)
+            if value is None:
+                notes.append(f"{name} {default:g} (default: not in the run's parameters)")
+                return default
+            return float(value)
+
+        f_p2f = setting(args.f_p2f, 'fp_controller', 'f_p2f_n', 0.015)
+        f_d = setting(args.f_d, 'cell_task', 'desired_force_n', 0.150)
+        rate = setting(args.rate, 'fp_controller', 'control_rate_hz', 1000.0)
         ident = None
         if args.identification:
             data = np.load(args.identification)
             ident = (data['voltage_v'], data['position_m'])
-        summary = compute_summary(series, args.f_p2f, args.f_d, 1.0 / args.rate)
-        summary['sim_time_s'] = float(series['t_s'].size / args.rate)
+        summary = compute_summary(series, f_p2f, f_d, 1.0 / rate)
+        summary['sim_time_s'] = float(series['t_s'].size / rate)
         summary['phase_events'] = [[t, n] for t, n in events]
+        if 'outcome' in run:
+            summary['outcome'] = run['outcome']
+            summary['cycle_completed'] = run['outcome'] == 'completed'
+        for key in ('loop_events', 'samples_incomplete'):
+            if key in run:
+                summary[key] = run[key]
+        summary['provenance'] = provenance(params)
+        summary['not_from_bag'] = list(NOT_FROM_BAG)
+        summary['report_settings'] = {'f_p2f_n': f_p2f, 'desired_force_n': f_d,
+                                      'control_rate_hz': rate,
+                                      'params_file': run['params_path']}
         os.makedirs(args.out, exist_ok=True)
         with open(os.path.join(args.out, 'summary.json'), 'w', encoding='utf-8') as handle:
-            json.dump({k: (None if isinstance(v, float) and not math.isfinite(v) else v)
-                       for k, v in summary.items()}, handle, indent=2)
-        paths = make_figures(series, events, args.out, ident, args.stiffness)
+            json.dump(_json_clean(summary), handle, indent=2)
+        openloop, thresholds = _openloop(params)
+        paths = make_figures(series, events, args.out, ident, openloop, thresholds)
+        paths.append(write_index(args.out, summary, params, paths, args.bag or args.series))
     except (OSError, ValueError, KeyError) as exc:
         print(f'stage_report: error: {exc}', file=sys.stderr)
         return 2
-    print(f'stage_report: wrote {args.out}/summary.json and {len(paths)} figure files')
+    for note in notes:
+        print(f'stage_report: {note}', file=sys.stderr)
+    print(f'stage_report: wrote {args.out}/summary.json, index.html and {len(paths) - 1} '
+          'figure files')
     return 0
 
 

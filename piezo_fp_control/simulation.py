@@ -210,13 +210,14 @@ def run_identification(stage_params: StageParams, p: IdentifyParams,
     return fit_identification(seq, y, first, p), seq, y
 
 
-def open_loop_check(model: ModifiedPI, stage_params: StageParams, duration_s: float = 6.0
-                    ) -> dict:
+def open_loop_check(model: ModifiedPI, stage_params: StageParams, duration_s: float = 6.0,
+                    traces: dict | None = None) -> dict:
     """Feedforward only, on a trajectory not used for fitting: max error in % of span.
 
     The desired displacement wanders between 10 % and 90 % of the identified range with
     reversals of several sizes. Compensated: ``v = H^-1(x_d)``. Uncompensated: the nominal
-    linear map of the datasheet (travel over drive range).
+    linear map of the datasheet (travel over drive range). ``traces``, if given, receives
+    the desired displacement and both responses (m), and the span.
     """
     sp = dataclasses.replace(stage_params, object_enabled=False, position_noise_m=0.0)
     dt = 1.0 / sp.control_rate_hz
@@ -246,6 +247,8 @@ def open_loop_check(model: ModifiedPI, stage_params: StageParams, duration_s: fl
         stage.run_open_loop(np.linspace(sp.v_min_v, sp.v_max_v, 200))
         stage.run_open_loop(np.linspace(sp.v_max_v, sp.v_min_v, 200))
         x = np.array([stage.step(float(v)).true_position_m for v in volts])
+        if traces is not None:
+            traces.update({'desired_m': x_d[:-1], f'{name}_m': x[:-1], 'span_m': span})
         err = x[:-1] - x_d[:-1]
         out[f'{name}_max_pct'] = float(np.max(np.abs(err)) / span * 100)
         out[f'{name}_rms_pct'] = float(np.sqrt(np.mean(err ** 2)) / span * 100)

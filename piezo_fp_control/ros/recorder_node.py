@@ -15,8 +15,9 @@ Nothing is lost:
   file flushed, or the SQLite3 transaction committed; what the kill loses is at most that.
   ``stage_bag_restore BAG`` then rebuilds a complete bag from what is on disk.
 
-The parameters of the stage's nodes at the start of the run are saved as ``params.yaml``
-in the bag directory, a params file that ``--params-file`` accepts.
+The parameters of the run's nodes (``record_parameters_of``: the stage, compensator,
+controller, sequencer and monitor) and the recorder's own, at the start of the run, are saved
+as ``params.yaml`` in the bag directory, a params file that ``--params-file`` accepts.
 """
 
 from __future__ import annotations
@@ -55,6 +56,9 @@ TOPICS = [
     ('reference/force', JointTrajectory, 'trajectory_msgs/msg/JointTrajectory', 'latched'),
     ('mode', Header, 'std_msgs/msg/Header', 'latched'),
     ('phase', Header, 'std_msgs/msg/Header', 'latched'),
+    ('outcome', Header, 'std_msgs/msg/Header', 'latched'),
+    ('loop_status', Header, 'std_msgs/msg/Header', 'latched'),
+    ('home_effort', WrenchStamped, 'geometry_msgs/msg/WrenchStamped', 'latched'),
     ('/diagnostics', DiagnosticArray, 'diagnostic_msgs/msg/DiagnosticArray', 'other'),
     ('/clock', Clock, 'rosgraph_msgs/msg/Clock', 'sample'),
 ]
@@ -94,7 +98,9 @@ class StageRecorder(Node):
                                      'this often: what a SIGKILL can lose [s]', 0.01, 60.0)
         self.nodes = declare_extra(self, 'record_parameters_of',
                                    ['nanocube_sim', 'pi_compensator', 'fp_controller',
-                                    'cell_task'], 'nodes whose parameters are saved')
+                                    'cell_task', 'run_monitor'],
+                                   "nodes whose parameters are saved (with the recorder's "
+                                   'own: every node of the run)')
         self.storage_name = storage
         store = get_typestore(Stores.ROS2_JAZZY)
         plugin = StoragePlugin.MCAP if storage == 'mcap' else StoragePlugin.SQLITE3
@@ -224,7 +230,11 @@ class StageRecorder(Node):
     def save_parameters(self) -> None:
         """params.yaml: one section per node, as ``--params-file`` wants it."""
         doc = {}
-        for node, values in self._params.items():
+        params = dict(self._params)
+        params[self.get_name()] = {                 # its own: every node of the run
+            name: from_parameter_value(p.get_parameter_value())
+            for name, p in self.get_parameters_by_prefix('').items()}
+        for node, values in params.items():
             nested: dict = {}
             for key, value in values.items():
                 parts = key.split('.')
@@ -240,7 +250,7 @@ class StageRecorder(Node):
             handle.write('# Parameters of every node at the start of the run (SI units).\n')
             yaml.safe_dump(doc, handle, sort_keys=True)
         self._params_saved = True
-        self.get_logger().info(f'saved the parameters of {len(doc)} nodes')
+        self.get_logger().info(f'saved the parameters of {len(doc) - 1} nodes and its own')
 
     # -- closing ------------------------------------------------------------------------------
     def shutdown(self) -> None:
