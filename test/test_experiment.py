@@ -15,6 +15,7 @@ from piezo_fp_control.simulate_main import main
 from piezo_fp_control.simulation import run_experiment
 from piezo_fp_control.supervisor import Mode, Phase
 
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 # The paper's figures (Fallahinia et al., section IV).
 PAPER_POSITION_M = 0.59e-6
 PAPER_FORCE_N = 4.48e-3
@@ -280,3 +281,19 @@ def test_summary_says_where_it_comes_from_and_reruns_from_its_params(simulated, 
                  '--seed', '8']) in (0, 3)
     other = json.loads((tmp_path / 'summary.json').read_text())['provenance']
     assert other['seed'] == 8 and other['params_sha256'] != prov['params_sha256']
+
+
+def test_the_readme_prints_what_simulate_prints(simulated):
+    """Every position and force error line that simulate prints stands verbatim in the
+    README (scripts/update_readme.py writes them), in both printed blocks."""
+    from piezo_fp_control.simulate_main import _table
+    _, s = simulated
+    lines = [ln for ln in _table(s).splitlines()
+             if ln.startswith(('position error', 'force error'))]
+    assert len(lines) == 3
+    readme = open(os.path.join(ROOT, 'README.md'), encoding='utf-8').read()
+    for block in ('simulate', 'experiment'):
+        text = readme.split(f'<!-- {block}:begin -->')[1].split(f'<!-- {block}:end -->')[0]
+        missing = [ln for ln in lines if ln not in text.splitlines()]
+        assert not missing, f'README {block} block is stale (run scripts/update_readme.py): ' \
+            f'{missing}'
