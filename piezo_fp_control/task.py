@@ -202,6 +202,10 @@ class CellTask:
         """
         p = self.p
         ph = self.phase
+        if ph is Phase.IDLE and state == 'failed':          # no cycle on a failed loop
+            self.outcome = f'aborted: real-time loop failed before the cycle: {reason}'
+            self._enter(Phase.DONE, t)
+            return
         if ph in (Phase.IDLE, Phase.DONE, Phase.ABORT):
             return
         if state == 'failed':

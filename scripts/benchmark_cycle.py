@@ -5,7 +5,10 @@ configuration; ``separate``: every node its own process), each control rate and 
 (``quiet``; ``busy``: one core kept busy by a spinning process for the whole run), runs
 ``scripts/run_experiment.sh --realtime`` and prints one row: its exit status and outcome, the
 stage's late fraction and command latency over the run, the accuracy figures and the peak
-true force. The first run identifies the hysteresis; the others reuse it.
+true force. The first run identifies the hysteresis; the others reuse it. Columns: pos um = true
+position error over position mode, F mN = true force error over force mode, Fhold = the same
+in the hold, ovs % = contact overshoot over the dwell, start = start-up excursion in nm, peak
+= the true peak force; latency = sample out to its command in, over the whole run.
 
 Usage::
 
@@ -64,7 +67,9 @@ def row(config: str, rate: float, load: str, s: dict) -> dict:
         'late_fraction': (late / samples) if samples and late is not None else None,
         'latency_p50_s': loop.get('latency_p50_s'), 'latency_p99_s': loop.get('latency_p99_s'),
         'position_error_max_m': s.get('position_error_max_m'),
+        'force_error_force_mode_max_n': s.get('force_error_force_mode_max_n'),
         'force_error_max_n': s.get('force_error_max_n'),
+        'startup_position_excursion_m': s.get('startup_position_excursion_m'),
         'contact_overshoot_pct': s.get('contact_overshoot_pct'),
         'mode_switches': s.get('mode_switches'),
         'peak_force_n': s.get('peak_force_n'),
@@ -80,7 +85,8 @@ def _f(value, scale=1.0, fmt='.3g') -> str:
 def table(rows: list[dict]) -> str:
     """The rows as a fixed-width table."""
     head = (f'{"config":9s} {"rate":>5s} {"load":5s} {"exit":>4s} {"late %":>7s} '
-            f'{"p50 ms":>7s} {"p99 ms":>7s} {"pos um":>7s} {"F mN":>6s} {"ovs %":>6s} '
+            f'{"p50 ms":>7s} {"p99 ms":>7s} {"pos um":>7s} {"F mN":>6s} {"Fhold":>6s} '
+            f'{"ovs %":>6s} {"start":>6s} '
             f'{"sw":>2s} {"peak mN":>7s}  outcome')
     lines = [head]
     for r in rows:
@@ -88,7 +94,9 @@ def table(rows: list[dict]) -> str:
             f'{r["config"]:9s} {r["rate_hz"]:5.0f} {r["load"]:5s} {r["exit"]!s:>4s} '
             f'{_f(r["late_fraction"], 100):>7s} {_f(r["latency_p50_s"], 1e3):>7s} '
             f'{_f(r["latency_p99_s"], 1e3):>7s} {_f(r["position_error_max_m"], 1e6):>7s} '
+            f'{_f(r["force_error_force_mode_max_n"], 1e3):>6s} '
             f'{_f(r["force_error_max_n"], 1e3):>6s} {_f(r["contact_overshoot_pct"]):>6s} '
+            f'{_f(r["startup_position_excursion_m"], 1e9):>6s} '
             f'{_f(r["mode_switches"], 1, "d") if r["mode_switches"] is not None else "-":>2s} '
             f'{_f(r["peak_force_n"], 1e3, ".1f"):>7s}  {r["outcome"][:70]}')
     return '\n'.join(lines)

@@ -249,3 +249,11 @@ def test_failed_loop_aborts_with_its_reason():
     from piezo_fp_control.supervisor import Mode
     task.step(20.0, Mode.POSITION)
     assert task.outcome == 'aborted: real-time loop failed: no command for 200 ms'
+
+
+def test_a_loop_that_fails_before_the_cycle_starts_none():
+    task = CellTask(TaskParams())
+    task.on_loop(0.3, 'failed', 'no command for 200 ms', 110e-6, 0.0)
+    assert task.phase is Phase.DONE
+    assert task.outcome == ('aborted: real-time loop failed before the cycle: no command for '
+                            '200 ms')

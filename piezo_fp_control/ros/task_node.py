@@ -104,7 +104,13 @@ class CellTaskNode(Node):
         if self._loop_event is not None:
             state, reason = self._loop_event
             self._loop_event = None
+            idle = self.task.phase is Phase.IDLE
             self.task.on_loop(t, state, reason, self._x_ref, self._f_ref)
+            if idle and self.task.phase is Phase.DONE:         # the loop failed first
+                self.want_start = False
+                self.pub_outcome.publish(Header(stamp=to_stamp(t),
+                                                frame_id=self.task.outcome or ''))
+                self.get_logger().error(self.task.outcome)
         if self.want_start and t >= self.t_ready - 1e-9:
             self.want_start = False
             self._tare()
