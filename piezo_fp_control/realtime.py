@@ -137,7 +137,7 @@ class RealtimeLoop:
         self.answered: float | None = None         # stamp the applied command answered
         self._pending: tuple[float, float, int] | None = None   # (v, answered, sub-step)
         self._newest_answered = -math.inf
-        self._sent: dict[float, float] = {}        # sample stamp -> wall time published
+        self._sent: dict[int, float] = {}          # sample stamp (ns) -> wall time published
         self._period_start_wall = None
         self._first_wall = None
         self._last_command_wall = None
@@ -146,7 +146,8 @@ class RealtimeLoop:
         self._answered_this = False
         self._current = None
         self._lat_i = 0
-        self._late = np.zeros(params.window, dtype=bool)
+        self._late = [False] * params.window       # ring of the window, O(1) a sample
+        self._late_sum = 0
         self._lat = np.full(params.window, np.nan)
         self._i = 0
         self._n = 0
@@ -162,8 +163,8 @@ class RealtimeLoop:
             self._last_command_wall = wall_s
         self._current = _key(stamp_s)
         self._sent[self._current] = wall_s
-        if len(self._sent) > 64:
-            del self._sent[min(self._sent)]
+        if len(self._sent) > 64:                 # insertion order is stamp order
+            del self._sent[next(iter(self._sent))]
         self._period_start_wall = wall_s
 
     def command(self, voltage_v: float, answers_s: float, wall_s: float) -> str:
@@ -233,7 +234,8 @@ class RealtimeLoop:
         self._lat_i += 1
 
     def _reset_window(self) -> None:
-        self._late[:] = False
+        self._late = [False] * self.p.window
+        self._late_sum = 0
         self._lat[:] = np.nan
         self._n = 0
 
@@ -244,6 +246,7 @@ class RealtimeLoop:
         answered = self._answered_this
         # not answered within its period: answered late (applied later) or never (missed)
         late = not answered
+        self._late_sum += late - self._late[i]
         self._late[i] = late
         self._answered_this = False
         self._i += 1
@@ -293,13 +296,7 @@ class RealtimeLoop:
 
     def bad_fraction(self) -> float:
         """Late or missed samples in the window (0 before any)."""
-        n = self._n
-        if n == 0:
-            return 0.0
-        if n < self.p.window:
-            idx = [(self._i - 1 - j) % self.p.window for j in range(n)]
-            return float(np.mean(self._late[idx]))
-        return float(np.mean(self._late))
+        return self._late_sum / self._n if self._n else 0.0
 
     def health(self) -> dict:
         """Window figures for ``/diagnostics``."""

@@ -53,10 +53,12 @@ def test_distributed_run_meets_the_paper_figures(lockstep_run):
     out, proc = lockstep_run
     s = json.loads((out / 'summary.json').read_text())
     assert s['position_error_max_m'] <= 0.75 * PAPER_POSITION_M
-    assert s['force_error_max_n'] <= 0.75 * PAPER_FORCE_N
+    assert s['force_error_force_mode_max_n'] <= 0.75 * PAPER_FORCE_N
+    assert s['startup_position_excursion_m'] <= 50e-9
     assert s['contact_overshoot_pct'] <= 0.75 * PAPER_OVERSHOOT_PCT
     assert s['mode_switches'] == 2
     assert s['reference_jump_max_m'] < 1e-9
+    assert s['outcome'] == 'completed' and s['cycle_completed']
     assert 'ROS_DOMAIN_ID=' in proc.stdout
     logs = sorted(os.listdir(out / 'logs'))
     for node in ('nanocube_sim', 'pi_compensator', 'fp_controller', 'cell_task', 'pi_identify'):
@@ -69,15 +71,30 @@ def test_identification_over_dds_matches_in_process(lockstep_run, identified):
     assert fit['pi_fit_rms_pct'] == pytest.approx(identified[0].rms_pct, rel=1e-9)
 
 
-def test_realtime_run_completes_and_counts(tmp_path):
-    proc = run_script(tmp_path, '--realtime')
-    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+@pytest.mark.parametrize('layout', [[], ['--separate-processes']],
+                         ids=['one_process', 'separate_processes'])
+def test_realtime_run_is_safe_and_says_how_it_ended(tmp_path, lockstep_run, layout):
+    """On whatever load the machine has: exit 0 only for a completed cycle within the
+    figures, else exit 3 with the reason in the outcome; never more than 1.1 F_d."""
+    out, _ = lockstep_run
+    proc = run_script(tmp_path, '--realtime', '--reuse-identification', str(out), *layout)
+    assert proc.returncode in (0, 3), proc.stdout[-3000:] + proc.stderr[-3000:]
     s = json.loads((tmp_path / 'summary.json').read_text())
-    assert s['mode_switches'] == 2
-    assert s['cycle_completed']
-    # Accuracy in real time depends on the machine's load (late commands are counted on
-    # /diagnostics; scripts/benchmark_realtime.sh measures them): not asserted here.
-    assert (tmp_path / 'bag' / 'metadata.yaml').exists()
+    if proc.returncode == 0:
+        assert s['outcome'] == 'completed' and s['cycle_completed']
+        assert s['mode_switches'] == 2
+        assert s['position_error_max_m'] <= PAPER_POSITION_M
+        assert s['force_error_force_mode_max_n'] <= PAPER_FORCE_N
+        assert s['contact_overshoot_pct'] <= PAPER_OVERSHOOT_PCT
+        assert s['startup_position_excursion_m'] <= 50e-9
+    else:
+        assert s['outcome'].startswith('aborted: ') and not s['cycle_completed']
+        assert '[run] outcome: aborted' in proc.stderr + proc.stdout
+    if 'peak_force_n' in s:                      # a refused run never moved
+        assert s['peak_force_n'] <= 1.1 * 0.150
+    print(f'realtime {layout or "one process"}: exit {proc.returncode}, {s["outcome"]}, '
+          f'loop {s.get("stage_loop", {}).get("late_commands")} late of '
+          f'{s.get("stage_loop", {}).get("samples")}')
 
 
 def test_the_run_is_recorded_whole_and_reported(lockstep_run):

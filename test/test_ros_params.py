@@ -10,9 +10,25 @@ import time
 import pytest
 import rclpy
 from rclpy.context import Context
-from rosutil import exe, params, Procs, ros_env
+from rosutil import exe, params, Procs, ros_env, wait_for_line
 
 from piezo_fp_control.ros.param_tool import ParamClient, to_parameter_value
+
+
+class ReadyParamClient(ParamClient):
+    """A ParamClient whose calls are repeated until the service answers (60 s at most): a
+    client made just before its call can miss the answer, when the service's response writer
+    has not matched it yet (``wait_for_service`` sees only the request side). Every call of
+    these tests is idempotent."""
+
+    def _call(self, srv_type, name, request):
+        deadline = time.monotonic() + 60.0
+        while True:
+            try:
+                return super()._call(srv_type, name, request)
+            except TimeoutError:
+                if time.monotonic() >= deadline:
+                    raise
 
 
 @pytest.fixture
@@ -26,7 +42,7 @@ def controller():
         rclpy.init(context=ctx, domain_id=int(env['ROS_DOMAIN_ID']))
         node = rclpy.create_node('test_param_client', context=ctx)
         try:
-            yield ParamClient(node, '/fp_controller', timeout_s=15.0), proc
+            yield ReadyParamClient(node, '/fp_controller', timeout_s=5.0), proc
         finally:
             node.destroy_node()
             rclpy.try_shutdown(context=ctx)
@@ -122,6 +138,6 @@ def test_weights_missing_stops_the_compensator():
 def test_node_runs_until_sigint():
     with Procs(ros_env()) as procs:
         p = procs.start('nanocube_sim', '--ros-args', *params('nanocube_sim.yaml'))
-        time.sleep(1.5)
+        wait_for_line(p, r'\[nanocube_sim\]: \w+ stage at')     # up and spinning
         assert p.poll() is None
     assert p.returncode == 0

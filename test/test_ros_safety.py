@@ -31,7 +31,7 @@ def peer():
     rclpy.try_shutdown(context=ctx)
 
 
-def spin_until(ex, cond, timeout=20.0):
+def spin_until(ex, cond, timeout=60.0):
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
         ex.spin_once(timeout_sec=0.05)
@@ -57,7 +57,7 @@ def test_stage_drops_a_nan_voltage_and_steps_on_a_valid_one(peer):
     node.create_subscription(DiagnosticArray, '/diagnostics', diags.append, 10)
     pub = node.create_publisher(Vector3Stamped, 'voltage', SAMPLE_QOS)
     procs.start('nanocube_sim', '--ros-args', *params('nanocube_sim.yaml'))
-    assert spin_until(ex, lambda: samples)
+    assert spin_until(ex, lambda: samples and pub.get_subscription_count())
     bad = Vector3Stamped()
     bad.header.stamp = samples[0].header.stamp
     bad.vector.x = float('nan')
@@ -86,7 +86,8 @@ def test_controller_drops_nan_and_reports_stale_inputs(peer, tmp_path):
     p, f = PointStamped(), WrenchStamped()
     p.point.x = float('nan')
     pos.publish(p)                                  # realtime inputs keep only the newest
-    spin_until(ex, lambda: False, timeout=0.5)      # sample: let this one be taken first
+    assert spin_until(ex, lambda: diag_value(       # sample: this one is taken first
+        diags, 'fp_controller', 'dropped_non_finite') == '1')
     p.point.x, f.wrench.force.x = 110e-6, 0.0
     p.header.stamp.nanosec = f.header.stamp.nanosec = 1_000_000
     pos.publish(p)
@@ -122,7 +123,7 @@ def test_stage_applies_the_safe_voltage_after_a_command_timeout(peer, tmp_path):
     fast.write_text('nanocube_sim:\n  ros__parameters:\n    command_timeout_s: 0.2\n'
                     '    safe_voltage_v: -20.0\n')
     procs.start('nanocube_sim', '--ros-args', *params('nanocube_sim.yaml', str(fast)))
-    assert spin_until(ex, lambda: samples)
+    assert spin_until(ex, lambda: samples and pub.get_subscription_count())
     v = Vector3Stamped()
     v.header.stamp = samples[0].header.stamp
     v.vector.x = 10.0

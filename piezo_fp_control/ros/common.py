@@ -27,7 +27,8 @@ from ..schema import spec_for
 __all__ = ['SAMPLE_QOS', 'REALTIME_QOS', 'input_qos', 'LATCHED_QOS', 'SettingsBinding',
            'run_nodes', 'make_executor', 'declare_extra', 'NodeExit']
 
-#: Per-sample streams of the loop: reliable, deep enough that nothing is lost in lockstep.
+#: Per-sample streams of the loop: reliable, deep enough that nothing is lost in lockstep, and
+#: that a recorder or monitor held back for seconds by a busy host catches up (10 s at 1 kHz).
 SAMPLE_QOS = QoSProfile(reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST,
                         depth=1000, durability=DurabilityPolicy.VOLATILE)
 #: Per-sample inputs of a real-time loop: only the newest sample matters (no backlog).
@@ -189,31 +190,87 @@ def _params_files(argv: list[str]) -> list[str]:
     return files
 
 
+class _StopRequest:
+    """SIGINT and SIGTERM as a stop request: a flag that the spin loop checks.
+
+    rclpy's own handlers are not installed: they shut the context down at once, from
+    rclpy's signal thread, while a callback of this process may be publishing (which then
+    fails with ``RCLError: publisher's context is invalid``). Here the main thread ends the
+    spin loop, then shuts the nodes and the context down in order.
+    """
+
+    def __init__(self) -> None:
+        self.signals: list[int] = []
+        self._previous: dict[int, Any] = {}
+
+    def __bool__(self) -> bool:
+        return bool(self.signals)
+
+    def _request(self, signum, frame) -> None:
+        self.signals.append(signum)
+
+    def install(self) -> None:
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            try:
+                self._previous[sig] = signal.signal(sig, self._request)
+            except ValueError:                  # not the main thread: the caller's signals
+                break
+
+    def restore(self) -> None:
+        for sig, handler in self._previous.items():
+            signal.signal(sig, handler if handler is not None else signal.SIG_DFL)
+        self._previous.clear()
+
+
+def _shutdown_race(exc: BaseException, stop: _StopRequest) -> bool:
+    """An error of a shutdown racing with the nodes' work (a publish on a context that is
+    going, a destroyed handle), after a stop was requested or the context was shut down.
+    """
+    from rclpy.exceptions import InvalidHandle
+    from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
+    if isinstance(exc, ExternalShutdownException):
+        return True
+    if not isinstance(exc, (_rclpy.RCLError, InvalidHandle)):
+        return False
+    return bool(stop) or not rclpy.ok()
+
+
 def run_nodes(prog: str, factories: list[Callable[[], Node]], args: list[str] | None = None,
-              executor: str = 'events', graceful: bool = False) -> int:
+              executor: str = 'events', graceful: bool = False,
+              setup: Callable[[list[Node]], Any] | None = None) -> int:
     """The main() of every executable: init, build, spin, clean up; returns the exit code.
 
     A missing or malformed params file, or a bad value, ends the process at start with a
     one-line error on stderr and exit status 2. A node ends the run by setting ``done`` (and
-    optionally ``exit_code``). With ``graceful``, SIGINT/SIGTERM do not tear the context down
-    at once: the executor first takes what is still queued (for a recorder: nothing of the
-    tail is lost), then the nodes shut down.
+    optionally ``exit_code``). SIGINT and SIGTERM, at any moment, end the run with exit
+    status 0 and no traceback: they stop the spin loop (at once, or during start-up before
+    the nodes spin), then the nodes shut down (``shutdown()``, if they have one, then
+    ``destroy_node()``) and the context. With ``graceful``, the executor first takes what is
+    still queued (for a recorder: nothing of the tail is lost). ``setup``, if given, is
+    called with the nodes once they are built, before they spin (``fp_stack`` links its inner
+    loop there).
     """
     argv = list(sys.argv if args is None else args)
+    stop = _StopRequest()
+    stop.install()
+    try:
+        return _run(prog, factories, argv, executor, graceful, stop, setup)
+    finally:
+        stop.restore()
+
+
+def _run(prog: str, factories: list[Callable[[], Node]], argv: list[str], executor: str,
+         graceful: bool, stop: _StopRequest, setup=None) -> int:
     try:
         load_params_files(_params_files(argv))
     except ConfigError as exc:
         print(f'{prog}: error: {exc}', file=sys.stderr)
         return 2
-    stop = []
+    if stop:
+        return 0
+    from rclpy.signals import SignalHandlerOptions
     try:
-        if graceful:
-            from rclpy.signals import SignalHandlerOptions
-            rclpy.init(args=argv, signal_handler_options=SignalHandlerOptions.NO)
-            for sig in (signal.SIGINT, signal.SIGTERM):
-                signal.signal(sig, lambda *_: stop.append(True))
-        else:
-            rclpy.init(args=argv)
+        rclpy.init(args=argv, signal_handler_options=SignalHandlerOptions.NO)
     except Exception as exc:                  # rcl refuses the arguments
         print(f'{prog}: error: {str(exc).splitlines()[0]}', file=sys.stderr)
         return 2
@@ -221,21 +278,30 @@ def run_nodes(prog: str, factories: list[Callable[[], Node]], args: list[str] | 
     code = 0
     try:
         for factory in factories:
+            if stop:
+                break
             nodes.append(factory())
+        if setup is not None and not stop:
+            setup(nodes)
         ex = make_executor(executor)
         for node in nodes:
             ex.add_node(node)
         while rclpy.ok() and not stop and not any(getattr(n, 'done', False) for n in nodes):
             ex.spin_once(timeout_sec=0.1)
-        if stop:
+        stopped = bool(stop)                          # rather than done
+        if stopped and graceful:
             deadline = time.monotonic() + 1.0          # drain what is queued
             while rclpy.ok() and time.monotonic() < deadline:
                 ex.spin_once(timeout_sec=0.05)
-        code = max([getattr(n, 'exit_code', 0) for n in nodes] or [0])
+        code = 0 if stopped else max([getattr(n, 'exit_code', 0) for n in nodes] or [0])
     except NodeExit as exc:
         print(f'{prog}: error: {exc}' if str(exc) else f'{prog}: error', file=sys.stderr)
         code = exc.code
-    except (KeyboardInterrupt, ExternalShutdownException):
+    except KeyboardInterrupt:                 # a caller's own SIGINT handler
+        code = 0
+    except Exception as exc:
+        if not _shutdown_race(exc, stop):
+            raise
         code = 0
     finally:
         for node in nodes:
@@ -243,7 +309,7 @@ def run_nodes(prog: str, factories: list[Callable[[], Node]], args: list[str] | 
                 if hasattr(node, 'shutdown'):
                     node.shutdown()
                 node.destroy_node()
-            except Exception:                 # already gone on Ctrl-C
+            except Exception:                 # already gone
                 pass
         rclpy.try_shutdown()
     return code

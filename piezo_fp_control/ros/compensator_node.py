@@ -72,7 +72,9 @@ class PiCompensator(Node):
         self.pub_home.publish(home)
         self.pub_diag = self.create_publisher(DiagnosticArray, '/diagnostics', DIAG_QOS)
         qin = input_qos(self)
-        self.create_subscription(WrenchStamped, 'control_effort', self.on_effort, qin)
+        self._inputs = [self.create_subscription(WrenchStamped, 'control_effort',
+                                                 self.on_effort, qin)]
+        self.voltage_sink = None       # fp_stack's direct link to the stage (see stack.link)
         self.create_timer(1.0, self.publish_diagnostics)
         self._msg = Vector3Stamped()
         self._last_ns = None
@@ -101,6 +103,8 @@ class PiCompensator(Node):
                     f'{self.comp.clamp_count})', throttle_duration_sec=1.0)
         self._msg.header.stamp = msg.header.stamp
         self.pub.publish(self._msg)
+        if self.voltage_sink is not None:
+            self.voltage_sink(self._msg)
 
     def publish_diagnostics(self) -> None:
         """Clamp and drop counts."""

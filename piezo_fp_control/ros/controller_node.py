@@ -75,9 +75,11 @@ class FpController(Node):
         self.pub_diag = self.create_publisher(DiagnosticArray, '/diagnostics', DIAG_QOS)
         qin = input_qos(self)
         self.realtime = self.get_parameter('clock_mode').value == 'realtime'
-        self.create_subscription(PointStamped, 'position', self.on_position, qin)
-        self.create_subscription(WrenchStamped, 'force', self.on_force, qin)
-        self.create_subscription(Vector3Stamped, 'voltage_applied', self.on_applied, qin)
+        self._inputs = [
+            self.create_subscription(PointStamped, 'position', self.on_position, qin),
+            self.create_subscription(WrenchStamped, 'force', self.on_force, qin),
+            self.create_subscription(Vector3Stamped, 'voltage_applied', self.on_applied, qin)]
+        self.effort_sink = None        # fp_stack's direct link to the compensator (see link)
         self.create_subscription(JointTrajectory, 'reference/position', self.on_pos_ref,
                                  LATCHED_QOS)
         self.create_subscription(JointTrajectory, 'reference/force', self.on_force_ref,
@@ -103,6 +105,20 @@ class FpController(Node):
         self.create_timer(1.0, self.publish_diagnostics)
         self.create_timer(0.01, self.check_stale, clock=Clock(clock_type=ClockType.STEADY_TIME))
         self._publish_mode(Header())
+
+    def _send_effort(self) -> None:
+        self.pub_effort.publish(self._effort)
+        if self.effort_sink is not None:
+            self.effort_sink(self._effort)
+
+    def on_sample(self, applied: Vector3Stamped, position: PointStamped,
+                  force: WrenchStamped) -> None:
+        """A stage sample handed over directly (fp_stack's inner loop): the same callbacks
+        as the subscriptions, without the DDS hop.
+        """
+        self.on_applied(applied)
+        self.on_position(position)
+        self.on_force(force)
 
     def _on_set_extra(self, params) -> SetParametersResult:
         """The node's own live parameters take effect at once (ranges: the descriptors)."""
@@ -200,7 +216,7 @@ class FpController(Node):
         if ns == self._last_ns:                      # the stage re-sent a sample
             self.counts['duplicates'] += 1
             self._effort.header.stamp = stamp
-            self.pub_effort.publish(self._effort)
+            self._send_effort()
             return
         if not self._started:
             if self._home_effort is None:
@@ -213,7 +229,7 @@ class FpController(Node):
                              self._drive)
         self._effort.header.stamp = stamp
         self._effort.wrench.force.x = out.effort_n
-        self.pub_effort.publish(self._effort)
+        self._send_effort()
         self._last_ns = ns
         self._last_wall = time.monotonic()
         self._stale = False
@@ -246,7 +262,7 @@ class FpController(Node):
             self.counts['stale_holds'] += 1
             self.get_logger().warning('position/force inputs are stale: holding the last '
                                       'command', throttle_duration_sec=5.0)
-            self.pub_effort.publish(self._effort)
+            self._send_effort()
             self.publish_diagnostics()
 
     def publish_diagnostics(self) -> None:

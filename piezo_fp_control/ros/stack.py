@@ -32,6 +32,33 @@ def _classes():
 NODE_CLASSES = ('nanocube_sim', 'pi_compensator', 'fp_controller', 'cell_task', 'run_monitor')
 
 
+def link(nodes) -> bool:
+    """The inner loop's direct link: with the stage, the compensator and the controller in
+    this process and a real-time clock, each hands its output to the next by calling the
+    callback its subscription would call (stage -> controller -> compensator -> stage), in
+    the stage's tick, with no DDS hop; the topics are still published for every other
+    reader. The linked subscriptions are dropped, so nothing is processed twice (and the
+    stage takes commands from its own compensator only). Returns whether it linked.
+    """
+    from .compensator_node import PiCompensator
+    from .controller_node import FpController
+    from .stage_node import NanocubeSim
+    by = {type(n): n for n in nodes}
+    stage, comp, ctrl = by.get(NanocubeSim), by.get(PiCompensator), by.get(FpController)
+    if stage is None or comp is None or ctrl is None or stage.lockstep or not ctrl.realtime:
+        return False
+    for node in (stage, comp, ctrl):
+        for sub in node._inputs:
+            node.destroy_subscription(sub)
+        node._inputs = []
+    stage.sample_sink = ctrl.on_sample
+    ctrl.effort_sink = comp.on_effort
+    comp.voltage_sink = stage.on_voltage
+    stage.get_logger().info('inner loop linked in-process: stage -> controller -> '
+                            'compensator -> stage without DDS hops')
+    return True
+
+
 def main(args=None) -> int:
     """Entry point of ``fp_stack``."""
     argv = list(sys.argv if args is None else args)
@@ -48,6 +75,9 @@ def main(args=None) -> int:
                     help='no cyclic garbage collection while running (its pauses of about '
                          '1 ms make a 1 kHz loop late; the nodes make no reference cycles '
                          'per sample, so memory stays flat)')
+    ap.add_argument('--no-link', action='store_true',
+                    help='real time: keep the DDS hops between the stage, the controller and '
+                         'the compensator even in one process (default: linked directly)')
     opts = ap.parse_args(argv[1:ros_at])
     if opts.no_gc:
         import gc
@@ -69,4 +99,4 @@ def main(args=None) -> int:
               file=sys.stderr)
         return 2
     return run_nodes('fp_stack', [classes[n] for n in names], [argv[0]] + argv[ros_at:],
-                     executor=opts.executor)
+                     executor=opts.executor, setup=None if opts.no_link else link)

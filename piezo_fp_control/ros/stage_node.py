@@ -126,8 +126,9 @@ class NanocubeSim(Node):
         self.done = False
         self.pub_clock = (self.create_publisher(ClockMsg, '/clock', SAMPLE_QOS)
                           if self.lockstep else None)
-        self.create_subscription(Vector3Stamped, 'voltage', self.on_voltage,
-                                 SAMPLE_QOS if self.lockstep else REALTIME_QOS)
+        self.sample_sink = None        # fp_stack's direct link to the controller (stack.link)
+        self._inputs = [self.create_subscription(Vector3Stamped, 'voltage', self.on_voltage,
+                                                 SAMPLE_QOS if self.lockstep else REALTIME_QOS)]
         self.create_service(Trigger, '~/tare_force', self.on_tare)
 
         self._msg_pos = PointStamped()
@@ -273,6 +274,8 @@ class NanocubeSim(Node):
             del sent[min(sent)]
         if not self.lockstep:
             self.loop.sample_published(self.stage.t, self._sent_wall)
+            if self.sample_sink is not None:     # the inner loop in this process: at once
+                self.sample_sink(am, self._msg_pos, self._msg_force)
 
     def _publish_loop_status(self) -> None:
         """``loop_status`` when the loop's state changes (latched)."""
@@ -321,8 +324,9 @@ class NanocubeSim(Node):
 
     def _peers_ready(self, now: float) -> bool:
         """Everybody the run needs is there (checked only before the loop starts)."""
-        ready = (self.count_publishers('voltage') > 0
-                 and self.count_subscribers('position') >= self.min_subscribers)
+        linked = self.sample_sink is not None        # the controller, called directly
+        ready = ((linked or self.count_publishers('voltage') > 0)
+                 and self.count_subscribers('position') + linked >= self.min_subscribers)
         if ready and self.wait_nodes:
             present = {n for n, _ in self.get_node_names_and_namespaces()}
             ready = all(n in present for n in self.wait_nodes)
@@ -416,8 +420,9 @@ class NanocubeSim(Node):
 
     def publish_diagnostics(self) -> None:
         """Counts; in realtime the loop's state and its health over the sliding window."""
-        status = DiagnosticStatus(name=f'{self.get_fully_qualified_name()}: loop',
-                                  hardware_id='nanocube_sim')
+        ns = self.get_namespace().rstrip('/')
+        status = DiagnosticStatus(name=f'{ns}/nanocube_sim: loop' if ns else
+                                  'nanocube_sim: loop', hardware_id='nanocube_sim')
         values = dict(self.counts)
         values['sim_time_s'] = f'{self.stage.t:.3f}'
         values['force_offset_n'] = f'{self.stage.force_offset_n:.6f}'
