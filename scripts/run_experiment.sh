@@ -222,7 +222,8 @@ else
   stop_all
 fi
 if [ -n "$RATE" ]; then     # the experiment's nodes at another rate (identification: any)
-  printf '/**:\n  ros__parameters:\n    control_rate_hz: %s\n' "$RATE" >"$PARAMS/rate.yaml"
+  printf '/**:\n  ros__parameters:\n    control_rate_hz: %s\n' \
+    "$("$PY" -c 'import sys; print(float(sys.argv[1]))' "$RATE")" >"$PARAMS/rate.yaml"
   P+=(--params-file "$PARAMS/rate.yaml")
 fi
 
