@@ -292,13 +292,28 @@ PYEOF
   if [ ${#LAUNCHER[@]} -gt 0 ]; then REPORT=(ros2 run piezo_fp_control stage_report); else REPORT=("$ROOT/.venv/bin/stage_report"); fi
   "${REPORT[@]}" --bag "$OUT/bag" --identification "$OUT/pi_weights_data.npz" \
     --out "$OUT/report" --f-d "$F_D" > "$LOGS/stage_report.log" 2>&1 || {
-      echo "[run] stage_report failed; see $LOGS/stage_report.log" >&2; status=1; }
+      echo "[run] stage_report failed; see $LOGS/stage_report.log" >&2; status=3; }
   echo "[run] wrote $OUT/summary.json, series.npz, pi_weights.yaml, bag/, report/, logs/"
   verdict=0
-  "$PY" - "$OUT/summary.json" "$F_D" <<'PYEOF' || verdict=$?
-import json, sys
+  "$PY" - "$OUT/summary.json" "$F_D" "$OUT/report/summary.json" <<'PYEOF' || verdict=$?
+import json, os, sys
 from piezo_fp_control.metrics import figure_failures
+from piezo_fp_control.simulate_main import _table
 summary = json.load(open(sys.argv[1]))
+lost = summary.get('samples_incomplete') or 0
+if lost and os.path.exists(sys.argv[3]):
+    # the monitor fell behind on a busy host; the bag is the run's record: where the bag is
+    # complete, its figures (same definitions, same code) are the run's
+    bag = json.load(open(sys.argv[3]))
+    if bag.get('samples_incomplete') == 0:
+        skip = set(bag.get('not_from_bag', [])) | {'not_from_bag', 'provenance', 'outcome',
+                                                   'cycle_completed'}
+        summary.update({k: v for k, v in bag.items() if k not in skip})
+        summary['figures_from'] = f'bag (the monitor lost {lost} samples; the bag none)'
+        json.dump(summary, open(sys.argv[1], 'w'), indent=2)
+        print(f'[run] the monitor lost {lost} samples: the figures are the bag\'s (complete)',
+              file=sys.stderr)
+        print(_table(summary))
 failures = figure_failures(summary, float(sys.argv[2]))
 print(f'[run] outcome: {summary.get("outcome")}', file=sys.stderr)
 if failures:
