@@ -143,7 +143,6 @@ class NanocubeSim(Node):
         self._sent_at: dict[int, float] = {}  # publish wall time of the last few samples
         self._sent_wall = 0.0
         self._running = False
-        self._last_command_wall = time.monotonic()
         self._answered = True
         self._voltage = self.stage.voltage
         steady = Clock(clock_type=ClockType.STEADY_TIME)
@@ -390,13 +389,11 @@ class NanocubeSim(Node):
             result = self.loop.command(v, ns * 1e-9, now)
             if result == 'stale':
                 self.counts['stale_commands'] += 1
-            self._answered = True
             return
         if self._answered or ns != self._current_ns:
             self.counts['stale_commands'] += 1
             return
         self._answered = True
-        self._last_command_wall = now
         first = not self._running
         self._running = True
         if first:
