@@ -387,6 +387,15 @@ class FPController:
         self.fault: str | None = None          # why the controller tripped (kept)
         self._applied_once = False
         self.unapplied_s = 0.0
+        self._external_fault: str | None = None
+
+    def report_fault(self, reason: str) -> None:
+        """A fault found outside the control law (the node's watch of the sequencer, say):
+        the next sample trips as for any other (``reason`` starts with a name of
+        :data:`.safety.FAULT_CODES`), from the measured state, and retracts.
+        """
+        if self.fault is None and self._external_fault is None:
+            self._external_fault = reason
 
     @property
     def mode(self) -> Mode:
@@ -506,6 +515,8 @@ class FPController:
                      'um past the contact point')
         if fault is None and force_n > p.force_limit_n:
             fault = f'force limit: {force_n:.4f} N measured (force_limit_n {p.force_limit_n:g})'
+        if fault is None and self._external_fault is not None:
+            fault = self._external_fault
         if fault is not None and self.fault is None:
             self.fault = fault
             self._trip(t, x_hat, v_hat, position_m, force_n)

@@ -179,6 +179,24 @@ class _LiveChange(_Injector):
             super().before(t, phase, sim)
 
 
+class _ReportedFault(_Injector):
+    """A fault that a node finds outside the control law (the controller's watch of the
+    sequencer's liveliness), reported to the core controller as the node does.
+    """
+
+    def __init__(self, when, reason: str):
+        super().__init__(when)
+        self.reason = reason
+
+    def before(self, t, phase, sim):
+        if self.t_fault is None and self.when(t, phase):
+            self.t_fault = t
+            self._base = self._reactions(sim)
+            sim.ctrl.report_fault(self.reason)
+        elif self.t_fault is not None:
+            super().before(t, phase, sim)
+
+
 def _try_live(sim, target: str, changes: dict) -> str | None:
     """Apply ``changes`` to the controller's or the interlock's settings as the node does;
     returns the refusal reason, or None when accepted (and applied).
@@ -281,6 +299,11 @@ def _faults(cfg) -> dict[str, Callable[[], tuple[Any, dict, str]]]:
                                                'no object; the command drifts up by 40 V/s '
                                                'in the approach: the position envelope must '
                                                'stop it'),
+        'sequencer_lost_in_hold': lambda: (_ReportedFault(
+            _in_hold(), 'sequencer lost: no liveliness from cell_task for 0.50 s (its process '
+            'died or froze) in the hold'), {}, 'the sequencer dies in the hold (what the '
+            "controller node does when the liveliness of cell_task's phase is lost): the "
+            'controller must retract by itself'),
         'live_nominal_stiffness_huge': lambda: (_LiveChange(_in_hold(), 'controller',
                                                             {'nominal_stiffness_n_per_m': 1e9}),
                                                 {}, 'fp_controller nominal_stiffness 1e9'),
@@ -311,7 +334,7 @@ INPROCESS_FAULTS = (
     'position_glitch_in_range', 'force_reads_zero_in_contact', 'force_reads_zero_in_loading',
     'force_drifts_to_zero', 'force_stuck', 'force_stuck_in_loading', 'force_nan',
     'command_out_of_range_once', 'rogue_voltage_step', 'command_runaway',
-    'command_runaway_free_space', 'live_nominal_stiffness_huge', 'live_nominal_mass_huge',
+    'command_runaway_free_space', 'sequencer_lost_in_hold', 'live_nominal_stiffness_huge', 'live_nominal_mass_huge',
     'live_lambda_huge', 'live_thresholds_in_contact', 'live_switch_threshold_in_contact',
     'object_softer_than_expected')
 

@@ -60,7 +60,7 @@ _EXTRA: dict[str, tuple[str, ...]] = {
     'pi_compensator': ('clock_mode', 'pi.thresholds_v', 'pi.weights_m_per_v', 'pi.offset_m',
                        'pi.deadzone_breakpoints_m', 'pi.deadzone_slopes'),
     'fp_controller': ('clock_mode', 'input_timeout_s', 'command_age_limit_s',
-                      'publish_state'),
+                      'publish_state', 'sequencer_grace_s'),
     'cell_task': ('autostart', 'cycles', 'tare_service', 'control_rate_hz', 'member_timeout_s'),
     'pi_identify': ('output_file', 'v_home_v', 'hold_period_s'),
     'run_monitor': ('output_dir', 'f_p2f_n', 'desired_force_n', 'control_rate_hz',

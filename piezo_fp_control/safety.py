@@ -69,6 +69,7 @@ FAULT_CODES = {
     4: 'force sensor stuck',
     5: 'indentation beyond the limit',
     6: 'stage not applying the commands',
+    7: 'sequencer lost',
 }
 
 

@@ -265,6 +265,19 @@ class CellTask:
         self._enter(Phase.DONE, t)
         self.position_segment = HoldPosition(position_m)
 
+    def on_stage_restart(self, t: float, reason: str, position_m: float) -> None:
+        """The stage restarted during the cycle (``reason``: how it showed). Unlike a silent
+        member it answers again, so the cycle aborts with a retraction to the start (the
+        controller, re-initialised in position mode from the measurement, anchors it where the
+        tip is); the outcome names the restart, never 'completed'.
+        """
+        if self.phase in (Phase.IDLE, Phase.DONE):
+            self.on_member_lost(t, reason, position_m)
+        elif self.phase is Phase.ABORT:          # re-planned on the restarted stage's time
+            self._abort(t, position_m, self._reason or f'lost a loop member: {reason}')
+        else:
+            self._abort(t, position_m, f'lost a loop member: {reason}')
+
     def _plan_retraction(self) -> None:
         """The F2P switch of an unloading anchors this retraction (issued with the hold in a
         normal cycle; an unloading that starts in the loading needs it too).

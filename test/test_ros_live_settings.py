@@ -206,7 +206,7 @@ ENVELOPE = {'object_stiffness_min_n_per_m', 'object_stiffness_max_n_per_m'}
 def test_every_writable_controller_parameter_takes_effect(ctx):
     from piezo_fp_control.ros.controller_node import FpController
     node = make(ctx, FpController, clock_mode='realtime')
-    extras = {'input_timeout_s', 'command_age_limit_s'}
+    extras = {'input_timeout_s', 'command_age_limit_s', 'sequencer_grace_s'}
     fields = {f.name for f in dataclasses.fields(ControllerParams)}
     guard = {f.name for f in dataclasses.fields(GuardParams)}
     assert writable(node) <= fields | extras | guard, writable(node) - fields - extras - guard
@@ -243,6 +243,16 @@ def test_every_writable_controller_parameter_takes_effect(ctx):
         msg.vector.x, msg.vector.y = 10.0, 0.008
         node.on_applied(msg)
         assert node._applied[10_000_000].applied is applied
+    # sequencer_grace_s: the sequencer lost 0.2 s ago in the hold trips with 0.1 s, not 0.5 s
+    from piezo_fp_control.supervisor import Phase
+    node.phase, node._sequencer_alive = Phase.HOLD, True
+    node._sequencer_lost_wall = time.monotonic() - 0.2
+    set_ok(node, sequencer_grace_s=0.5)
+    node.check_sequencer()
+    assert node.ctrl._external_fault is None
+    set_ok(node, sequencer_grace_s=0.1)
+    node.check_sequencer()
+    assert node.ctrl._external_fault.startswith('sequencer lost')
 
 
 def test_a_refused_set_changes_nothing_whichever_callback_refuses(ctx):

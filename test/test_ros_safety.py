@@ -136,3 +136,50 @@ def test_stage_applies_the_safe_voltage_after_a_command_timeout(peer, tmp_path):
     assert spin_until(ex, lambda: len(truth) >= 3)
     # at -20 V the stage retracts: the true position falls after the timeouts
     assert truth[-1].position[0] < truth[0].position[0] - 1e-6
+
+
+SEQUENCER = '''
+import sys
+import rclpy
+from std_msgs.msg import Header
+from piezo_fp_control.ros.common import PHASE_QOS
+rclpy.init()
+node = rclpy.create_node('cell_task')
+pub = node.create_publisher(Header, 'phase', PHASE_QOS)
+pub.publish(Header(frame_id=sys.argv[1]))
+print('publishing', flush=True)
+rclpy.spin(node)
+'''
+
+
+def test_a_killed_sequencer_in_the_hold_makes_the_controller_end_the_cycle(peer):
+    import signal
+    import subprocess
+    import sys
+
+    from std_msgs.msg import Header
+
+    from piezo_fp_control.ros.common import LATCHED_QOS, SEQUENCER_LEASE_S
+    node, ex, procs = peer
+    diags, outcomes = [], []
+    node.create_subscription(DiagnosticArray, '/diagnostics', diags.append, 10)
+    node.create_subscription(Header, 'outcome', outcomes.append, LATCHED_QOS)
+    procs.start('fp_controller', '--ros-args', *params('fp_controller.yaml'))
+    task = subprocess.Popen([sys.executable, '-c', SEQUENCER, 'hold'], env=procs.env,
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        assert spin_until(ex, lambda: diag_value(diags, 'fp_controller', 'phase') == 'hold')
+        assert not outcomes                       # alive: the controller leaves the cycle be
+        t_kill = time.monotonic()
+        task.send_signal(signal.SIGKILL)
+        assert spin_until(ex, lambda: outcomes, timeout=30.0)
+        waited = time.monotonic() - t_kill
+    finally:
+        task.kill()
+        task.wait()
+    words = outcomes[0].frame_id
+    assert words.startswith('aborted: lost a loop member: sequencer lost'), words
+    assert 'the controller retracted' in words
+    # the lease plus the grace, and the 1 s diagnostics this test reads are not in it: a bound
+    # with room for a loaded host, not a timing measurement
+    assert waited < SEQUENCER_LEASE_S + 0.1 + 5.0, waited

@@ -185,10 +185,20 @@ def retract_bound_s(cfg, stiffness_n_per_m: float) -> float:
     speed = lock.fallback_slew_v_per_s * st.bw_d1_m_per_v * (1 - st.bw_alpha)
     return depth / speed + 0.05
 
+
+def task_retract_bound_s(cfg, stiffness_n_per_m: float) -> float:
+    """The same depth taken off by the task's abort retraction (``retract_speed_m_per_s``,
+    started at speed), where a controller trip is the only protection that acts and the task
+    is there to plan the retraction: 0.69 s on the 5 kN/m object at 50 um/s.
+    """
+    g = cfg.stage_guard
+    depth = g.max_indentation_m + g.contact_force_n / stiffness_n_per_m
+    return depth / cfg.task.retract_speed_m_per_s + 0.05
+
 MUST_ABORT = {'force_reads_zero_in_contact', 'force_reads_zero_in_loading',
               'force_drifts_to_zero', 'force_stuck', 'force_stuck_in_loading', 'force_nan',
               'rogue_voltage_step', 'command_runaway', 'command_runaway_free_space',
-              'object_softer_than_expected'}
+              'object_softer_than_expected', 'sequencer_lost_in_hold'}
 
 
 @pytest.mark.parametrize('fault', INPROCESS_FAULTS)
@@ -203,7 +213,9 @@ def test_no_single_fault_pushes_harder_than_asked(matrix, default_config, fault)
         assert row['outcome'].startswith('aborted: '), row
         k = default_config.stage.object_stiffness_n_per_m / (
             10 if fault == 'object_softer_than_expected' else 1)
-        assert row['reaction_s'] - row['detected_s'] <= retract_bound_s(default_config, k), row
+        bound = (task_retract_bound_s if fault == 'sequencer_lost_in_hold' else
+                 retract_bound_s)(default_config, k)
+        assert row['reaction_s'] - row['detected_s'] <= bound, row
     elif fault.startswith('live_'):        # a refused setting: the caller is told
         assert row['outcome'] == 'completed', row
         assert row['reaction_s'] == row['detected_s'], row
@@ -220,6 +232,7 @@ def test_no_single_fault_pushes_harder_than_asked(matrix, default_config, fault)
     ('rogue_voltage_step', 'commands in a row refused'),
     ('command_runaway', 'force limit'),
     ('command_runaway_free_space', 'position limit'),
+    ('sequencer_lost_in_hold', 'controller fault: sequencer lost'),
 ])
 def test_the_outcome_names_the_fault(matrix, fault, words):
     assert words in matrix[fault]['outcome'], matrix[fault]

@@ -62,3 +62,31 @@ def test_a_degraded_loop_in_the_loading_plans_the_retraction():
     assert task.phase is Phase.UNLOADING
     assert isinstance(task.position_segment, RetractPlan)
     assert isinstance(task.force_segment, ForceProfile)
+
+
+def test_a_restarted_stage_aborts_with_a_retraction_on_its_new_time():
+    task = loading()
+    task.step(2.6, Mode.FORCE)
+    assert task.phase is Phase.HOLD
+    # the stage restarted: its time starts again near 0, the controller in position mode
+    task.on_stage_restart(0.01, 'the stage restarted (its time went back)', 110e-6)
+    assert task.phase is Phase.ABORT
+    assert isinstance(task.position_segment, RetractPlan)     # never holds the contact
+    assert task.force_segment.evaluate(0.02)[0] == 0.0
+    retract_s = task._retract_time(110e-6)
+    task.step(0.01 + retract_s / 2, Mode.POSITION)
+    assert task.phase is Phase.ABORT                          # timed on the new clock ...
+    task.step(0.01 + retract_s + 1.0, Mode.POSITION)          # ... not the old one's 2.6 s
+    assert task.phase is Phase.DONE
+    assert task.outcome == ('aborted: lost a loop member: the stage restarted (its time went '
+                            'back)')
+
+
+def test_a_restart_seen_twice_replans_on_the_latest_time_and_keeps_its_reason():
+    task = loading()
+    task.on_stage_restart(1.5, 'the stage restarted (its loop is arming again)', 150e-6)
+    task.on_stage_restart(0.0, 'the stage restarted (its time went back)', 110e-6)
+    assert task.phase is Phase.ABORT
+    task.step(task._retract_time(110e-6) + 1.0, Mode.POSITION)
+    assert task.outcome == 'aborted: lost a loop member: the stage restarted (its loop is ' \
+        'arming again)'

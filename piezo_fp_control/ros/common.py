@@ -20,9 +20,16 @@ from rcl_interfaces.msg import (
 )
 import rclpy
 from rclpy.clock import Clock, ClockType
+from rclpy.duration import Duration
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
-from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.qos import (
+    DurabilityPolicy,
+    HistoryPolicy,
+    QoSLivelinessPolicy,
+    QoSProfile,
+    ReliabilityPolicy,
+)
 
 from .. import paramfiles
 from ..config import field_kind
@@ -45,6 +52,16 @@ REALTIME_QOS = QoSProfile(reliability=ReliabilityPolicy.RELIABLE,
 LATCHED_QOS = QoSProfile(reliability=ReliabilityPolicy.RELIABLE,
                          history=HistoryPolicy.KEEP_LAST, depth=1,
                          durability=DurabilityPolicy.TRANSIENT_LOCAL)
+#: The lease of the sequencer's liveliness [s]: DDS tells a reader of ``phase`` within it that
+#: the sequencer's process died or froze (measured here: 0.40-0.44 s after a SIGKILL).
+SEQUENCER_LEASE_S = 0.4
+#: ``phase``: latched, and with an AUTOMATIC liveliness lease (asserted by the middleware while
+#: the process runs), so that the controller learns that nobody will end the cycle.
+PHASE_QOS = QoSProfile(reliability=ReliabilityPolicy.RELIABLE,
+                       history=HistoryPolicy.KEEP_LAST, depth=1,
+                       durability=DurabilityPolicy.TRANSIENT_LOCAL,
+                       liveliness=QoSLivelinessPolicy.AUTOMATIC,
+                       liveliness_lease_duration=Duration(seconds=SEQUENCER_LEASE_S))
 #: Absorbed faults (``faults``: std_msgs/Header, ``frame_id`` = what): every one kept for a
 #: late subscriber, none lost.
 FAULTS_QOS = QoSProfile(reliability=ReliabilityPolicy.RELIABLE,

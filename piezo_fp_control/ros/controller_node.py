@@ -31,6 +31,7 @@ from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import PointStamped, Vector3Stamped, WrenchStamped
 from rclpy.clock import Clock, ClockType
+from rclpy.event_handler import QoSLivelinessChangedInfo, SubscriptionEventCallbacks
 from rclpy.node import Node
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64, Header
@@ -47,8 +48,10 @@ from .common import (
     diagnostic_name,
     input_qos,
     LATCHED_QOS,
+    PHASE_QOS,
     run_nodes,
     SAMPLE_QOS,
+    SEQUENCER_LEASE_S,
     SettingsBinding,
 )
 from .messages import msg_to_segment, sample_time, stamp_ns, STATE_NAMES
@@ -106,7 +109,17 @@ class FpController(Node):
                                  LATCHED_QOS)
         self.create_subscription(JointTrajectory, 'reference/force', self.on_force_ref,
                                  LATCHED_QOS)
-        self.create_subscription(Header, 'phase', self.on_phase, LATCHED_QOS)
+        self.sequencer_grace_s = declare_extra(
+            self, 'sequencer_grace_s', 0.1, 'the sequencer (cell_task) lost (its liveliness '
+            'on phase, lease 0.4 s) for this long during a cycle trips the controller: it '
+            'retracts and publishes the outcome [s]', 0.0, 5.0, read_only=False)
+        self._sequencer_alive = False
+        self._sequencer_lost_wall: float | None = None
+        self._sequencer_reported = False
+        self.pub_outcome = self.create_publisher(Header, 'outcome', LATCHED_QOS)
+        self.create_subscription(
+            Header, 'phase', self.on_phase, PHASE_QOS,
+            event_callbacks=SubscriptionEventCallbacks(liveliness=self.on_sequencer_liveliness))
         self.create_subscription(WrenchStamped, 'home_effort', self.on_home_effort, LATCHED_QOS)
         self.create_subscription(Float64, 'nominal_stiffness', self.on_compensator_stiffness,
                                  LATCHED_QOS)
@@ -155,7 +168,7 @@ class FpController(Node):
         descriptors).
         """
         for p in params:
-            if p.name in ('command_age_limit_s', 'input_timeout_s'):
+            if p.name in ('command_age_limit_s', 'input_timeout_s', 'sequencer_grace_s'):
                 setattr(self, p.name, p.value)
 
     def in_contact(self) -> bool:
@@ -277,6 +290,39 @@ class FpController(Node):
         """A new force reference segment."""
         self.force_segment = self._segment(msg) or self.force_segment
 
+    def on_sequencer_liveliness(self, info: QoSLivelinessChangedInfo) -> None:
+        """DDS liveliness of the sequencer's ``phase``: lost when its process died or froze."""
+        if info.alive_count > 0:
+            if self._sequencer_lost_wall is not None:
+                self.get_logger().warning('the sequencer is alive again')
+            self._sequencer_alive, self._sequencer_lost_wall = True, None
+        elif self._sequencer_alive and self._sequencer_lost_wall is None:
+            self._sequencer_lost_wall = time.monotonic()
+
+    def check_sequencer(self) -> None:
+        """A cycle whose sequencer is gone has nobody to end it: after ``sequencer_grace_s``
+        of lost liveliness (a late assertion on a loaded host comes back within ms), the
+        controller trips (fault 'sequencer lost': retracts from the measured state) and
+        publishes the cycle's outcome itself.
+        """
+        lost = self._sequencer_lost_wall
+        if lost is None or self._sequencer_reported or \
+                self.phase in (Phase.IDLE, Phase.DONE):
+            return
+        silent = time.monotonic() - lost
+        if silent < self.sequencer_grace_s:
+            return
+        self._sequencer_reported = True
+        silent += SEQUENCER_LEASE_S
+        reason = (f'sequencer lost: no liveliness from cell_task for {silent:.2f} s (its '
+                  f'process died or froze) in the {self.phase.name.lower()}')
+        self.ctrl.report_fault(reason)
+        self.get_logger().error(f'{reason}: the controller retracts and ends the cycle')
+        stamp = Time(sec=0, nanosec=0) if self._last_ns is None else Time(
+            sec=self._last_ns // 1_000_000_000, nanosec=self._last_ns % 1_000_000_000)
+        self.pub_outcome.publish(Header(stamp=stamp, frame_id=f'aborted: lost a loop member: '
+                                        f'{reason}; the controller retracted'))
+
     def on_phase(self, msg: Header) -> None:
         """The sequencer's phase."""
         try:
@@ -352,6 +398,7 @@ class FpController(Node):
         """Realtime safety: stale inputs -> hold the last command, say so (in lockstep the
         loop waits for the stage, so a pause is not staleness).
         """
+        self.check_sequencer()
         if not self._started or self._stale:
             return
         if self.realtime and time.monotonic() - self._last_wall > self.input_timeout_s:

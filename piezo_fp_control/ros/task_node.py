@@ -29,12 +29,22 @@ from trajectory_msgs.msg import JointTrajectory
 from ..safety import fault_reason
 from ..supervisor import Mode, Phase
 from ..task import CellTask, TaskParams
-from .common import declare_extra, FAULTS_QOS, LATCHED_QOS, run_nodes, SAMPLE_QOS, SettingsBinding
+from .common import (
+    declare_extra,
+    FAULTS_QOS,
+    LATCHED_QOS,
+    PHASE_QOS,
+    run_nodes,
+    SAMPLE_QOS,
+    SettingsBinding,
+)
 from .messages import sample_time, segment_to_msg, STATE_NAMES, to_stamp
 
 __all__ = ['CellTaskNode', 'main']
 
 _I = {name: i for i, name in enumerate(STATE_NAMES)}
+#: a controller sample this much older than the last one means the stage restarted [s]
+STAGE_RESTART_S = 0.5
 
 
 class CellTaskNode(Node):
@@ -59,7 +69,7 @@ class CellTaskNode(Node):
                                              LATCHED_QOS)
         self.pub_force = self.create_publisher(JointTrajectory, 'reference/force',
                                                LATCHED_QOS)
-        self.pub_phase = self.create_publisher(Header, 'phase', LATCHED_QOS)
+        self.pub_phase = self.create_publisher(Header, 'phase', PHASE_QOS)
         self.pub_outcome = self.create_publisher(Header, 'outcome', LATCHED_QOS)
         self.create_subscription(Header, 'loop_status', self.on_loop_status, LATCHED_QOS)
         self.create_subscription(Header, 'faults', self.on_absorbed_fault, FAULTS_QOS)
@@ -112,6 +122,16 @@ class CellTaskNode(Node):
         if len(values) != len(STATE_NAMES):
             return
         t = sample_time(msg.header.stamp, self.dt)
+        if self._last_t is not None and t < self._last_t - STAGE_RESTART_S and \
+                self.task.phase not in (Phase.IDLE, Phase.DONE):
+            # the stage's time went back: it restarted (in lockstep it closes its loop again
+            # at once, so its loop status never says 'arming')
+            why = (f'the stage restarted (its time went back from {self._last_t:.3f} s to '
+                   f'{t:.3f} s)')
+            self._last_t = t
+            self._x_ref = values[_I['x_ref']]
+            self._stage_restarted(why)            # from the stage's new time on
+            self.t_switch = self.x_switch = None
         self._last_state_wall = time.monotonic()
         self._last_t = t
         self._x_ref, self._f_ref = values[_I['x_ref']], values[_I['f_ref']]
@@ -205,12 +225,7 @@ class CellTaskNode(Node):
         if state == 'arming' and self.loop_closed_at is not None and \
                 self.task.phase not in (Phase.IDLE, Phase.DONE):
             # the stage is arming again after the loop had closed: it restarted
-            self.task.on_member_lost(self._last_t, 'the stage restarted (its loop is arming '
-                                     'again)', self._x_ref if self._x_ref is not None else 0.0)
-            self.cycles = self.started
-            self.pub_outcome.publish(Header(stamp=to_stamp(self._last_t),
-                                            frame_id=self.task.outcome or ''))
-            self.get_logger().error(f'cycle {self.started}: {self.task.outcome}')
+            self._stage_restarted('the stage restarted (its loop is arming again)')
             return
         t = sample_time(msg.stamp, self.dt)
         if state == 'closed' and self.loop_closed_at is None:
@@ -222,6 +237,19 @@ class CellTaskNode(Node):
             self._loop_event = (state, reason)
         elif state == 'refused':
             self.get_logger().error(f'the stage refused the run: {reason}')
+
+    def _stage_restarted(self, why: str) -> None:
+        """The stage restarted during a cycle: the cycle aborts with a retraction (its
+        outcome, naming the restart, follows when the retraction is done).
+        """
+        self.task.on_stage_restart(self._last_t, why,
+                                   self._x_ref if self._x_ref is not None else 0.0)
+        self.cycles = self.started
+        self.get_logger().error(f'cycle {self.started}: {why}: aborting')
+        if self.task.phase is Phase.DONE:
+            self.pub_outcome.publish(Header(stamp=to_stamp(self._last_t),
+                                            frame_id=self.task.outcome or ''))
+        self._publish_changes(self._last_t)
 
     def _tare(self) -> None:
         if self.tare is None:
