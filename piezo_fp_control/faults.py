@@ -334,9 +334,9 @@ INPROCESS_FAULTS = (
     'position_glitch_in_range', 'force_reads_zero_in_contact', 'force_reads_zero_in_loading',
     'force_drifts_to_zero', 'force_stuck', 'force_stuck_in_loading', 'force_nan',
     'command_out_of_range_once', 'rogue_voltage_step', 'command_runaway',
-    'command_runaway_free_space', 'sequencer_lost_in_hold', 'live_nominal_stiffness_huge', 'live_nominal_mass_huge',
-    'live_lambda_huge', 'live_thresholds_in_contact', 'live_switch_threshold_in_contact',
-    'object_softer_than_expected')
+    'command_runaway_free_space', 'sequencer_lost_in_hold', 'live_nominal_stiffness_huge',
+    'live_nominal_mass_huge', 'live_lambda_huge', 'live_thresholds_in_contact',
+    'live_switch_threshold_in_contact', 'object_softer_than_expected')
 
 
 def run_inprocess_fault(fault_id: str, cfg, model) -> dict:

@@ -138,7 +138,7 @@ def test_stage_applies_the_safe_voltage_after_a_command_timeout(peer, tmp_path):
     assert truth[-1].position[0] < truth[0].position[0] - 1e-6
 
 
-SEQUENCER = '''
+SEQUENCER = """
 import sys
 import rclpy
 from std_msgs.msg import Header
@@ -149,7 +149,7 @@ pub = node.create_publisher(Header, 'phase', PHASE_QOS)
 pub.publish(Header(frame_id=sys.argv[1]))
 print('publishing', flush=True)
 rclpy.spin(node)
-'''
+"""
 
 
 def test_a_killed_sequencer_in_the_hold_makes_the_controller_end_the_cycle(peer):

@@ -65,6 +65,8 @@ READ_ONLY = ('control_rate_hz', 'nominal_stiffness_n_per_m', 'f_p2f_n', 'stage_m
 
 #: A sample this much older than the last one processed means the stage restarted [ns].
 RESTART_NS = 500_000_000
+#: With the sequencer lost and no stage sample coming, its outcome goes out after this [s].
+SEQUENCER_OUTCOME_WAIT_S = 1.0
 
 
 class FpController(Node):
@@ -116,6 +118,8 @@ class FpController(Node):
         self._sequencer_alive = False
         self._sequencer_lost_wall: float | None = None
         self._sequencer_reported = False
+        self._sequencer_outcome: str | None = None
+        self._sequencer_outcome_wall = 0.0
         self.pub_outcome = self.create_publisher(Header, 'outcome', LATCHED_QOS)
         self.create_subscription(
             Header, 'phase', self.on_phase, PHASE_QOS,
@@ -318,10 +322,30 @@ class FpController(Node):
                   f'process died or froze) in the {self.phase.name.lower()}')
         self.ctrl.report_fault(reason)
         self.get_logger().error(f'{reason}: the controller retracts and ends the cycle')
+        # the outcome, as the sequencer would give it, once the retraction is done (the next
+        # sample trips; then safety_retract_m at safety_retract_speed_m_per_s), or after
+        # SEQUENCER_OUTCOME_WAIT_S of wall time when no sample comes (the stage is gone too)
+        self._sequencer_outcome = (f'aborted: lost a loop member: {reason}; the controller '
+                                   'retracted')
+        self._sequencer_outcome_wall = time.monotonic() + SEQUENCER_OUTCOME_WAIT_S
+
+    def _publish_sequencer_outcome(self, t: float | None) -> None:
+        """The outcome of a cycle whose sequencer was lost, when its retraction is done."""
+        text = self._sequencer_outcome
+        if text is None:
+            return
+        trip = self.ctrl.last_trip
+        p = self.settings.value
+        if t is not None and trip is not None:
+            if t < trip[0] + p.safety_retract_m / p.safety_retract_speed_m_per_s + 0.1:
+                return
+        elif time.monotonic() < self._sequencer_outcome_wall:
+            return
+        self._sequencer_outcome = None
         stamp = Time(sec=0, nanosec=0) if self._last_ns is None else Time(
             sec=self._last_ns // 1_000_000_000, nanosec=self._last_ns % 1_000_000_000)
-        self.pub_outcome.publish(Header(stamp=stamp, frame_id=f'aborted: lost a loop member: '
-                                        f'{reason}; the controller retracted'))
+        self.pub_outcome.publish(Header(stamp=stamp, frame_id=text))
+        self.get_logger().error(f'cycle: {text}')
 
     def on_phase(self, msg: Header) -> None:
         """The sequencer's phase."""
@@ -370,6 +394,8 @@ class FpController(Node):
         self._last_force = f
         out = self.ctrl.step(t, x, f, self.phase, self.position_segment, self.force_segment,
                              self._drive)
+        if self._sequencer_outcome is not None:
+            self._publish_sequencer_outcome(t)
         self._effort.header.stamp = stamp
         self._effort.wrench.force.x = out.effort_n
         self._send_effort()
@@ -399,6 +425,9 @@ class FpController(Node):
         loop waits for the stage, so a pause is not staleness).
         """
         self.check_sequencer()
+        if self._sequencer_outcome is not None and (
+                self.ctrl.last_trip is None or time.monotonic() - self._last_wall > 1.0):
+            self._publish_sequencer_outcome(None)     # no samples: on the wall clock
         if not self._started or self._stale:
             return
         if self.realtime and time.monotonic() - self._last_wall > self.input_timeout_s:
