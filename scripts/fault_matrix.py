@@ -57,7 +57,8 @@ a frozen stage (a lockstep world stops with its stage). A frozen controller or c
 is a lockstep fault too: the stage waits ``command_timeout_s`` of wall time
 (:data:`LOCKSTEP_STAGE`), then trips. ``note`` says why each attempt before failed.
 The ``apart`` rows run at :data:`APART_RATE_HZ` with the loop-health thresholds
-:data:`APART_STAGE` (see there for what was measured and why); the ``linked`` rows as shipped.
+:data:`APART_STAGE` (see there for what was measured and why); the ``linked`` rows at
+:data:`LINKED_RATE_HZ` with the shipped thresholds (see there why not 1 kHz).
 
 **Injection.** The fault is injected :data:`INJECT_AFTER_S` into the hold (stage time: the
 newest ground-truth stamp against the ``phase`` message's stamp), except ``cpu_hog_realtime``,
@@ -139,8 +140,9 @@ import benchproc
 from benchproc import CONFIG, VENV_BIN
 import numpy as np
 
-__all__ = ['FAULTS', 'FaultSpec', 'APART_RATE_HZ', 'APART_STAGE', 'compute_row', 'judge',
-           'peak_after', 'safe_since', 'stage_runs', 'voltage_steps', 'reaction_limit_s', 'main']
+__all__ = ['FAULTS', 'FaultSpec', 'APART_RATE_HZ', 'APART_STAGE', 'LINKED_RATE_HZ', 'compute_row',
+           'judge', 'peak_after', 'safe_since', 'stage_runs', 'voltage_steps', 'reaction_limit_s',
+           'main']
 
 #: stage time into the hold at which a fault is injected [s]
 INJECT_AFTER_S = 1.0
@@ -177,9 +179,17 @@ RT_PRIORITY = 50
 #: shipped 0.5 s of wall time; the degraded threshold and gap are loosened so that DDS jitter
 #: alone does not end the cycle; what detects a lost member (``command_timeout_s``,
 #: ``failed_fraction``) stays as shipped. 500 Hz keeps the controller's observer stable
-#: (``ControllerParams.validate``). The ``linked`` rows run as shipped (config/: 1 kHz, the
-#: defaults); ``--shipped-rig`` runs every row so.
+#: (``ControllerParams.validate``). ``--shipped-rig`` runs every row as shipped.
 APART_RATE_HZ = 500.0
+#: The rate of the ``linked`` rows (with the stage's default thresholds). On 2026-12-13 this
+#: host had 11-16 % of its CPU stolen by the hypervisor (vmstat ``st``), and even an idle
+#: Python loop sleeping to 1 ms deadlines woke > 0.75 ms late in 1.5-2 % of its periods
+#: (``benchmark_realtime.py``'s platform floor): at 1 kHz the linked loop was 10-13 % late
+#: alone and the rows that need the hold never reached it (kill_task_in_hold,
+#: rogue_voltage_out_of_range_linked: 0 of 3 attempts each); at 500 Hz every linked row
+#: reached its fault at the first attempt. The safety bars do not depend on the rate; the
+#: figures' bars (overshoot, designed for 1 kHz) are not judged here.
+LINKED_RATE_HZ = 500.0
 APART_STAGE = {'health_window_samples': 250, 'degraded_fraction': 0.5, 'degraded_gap_s': 0.05}
 #: The stage of a lockstep fallback row: a command timeout of 1 s (the shipped lockstep
 #: default, 2 s, spares a slow test host). 0.4 s was too short here: with 11-16 % of the CPU
@@ -731,6 +741,8 @@ class Context:
             return self.rate_hz
         if layout.startswith('apart:') and not self.shipped_rig:
             return APART_RATE_HZ
+        if layout == 'linked' and not self.shipped_rig:
+            return LINKED_RATE_HZ
         return self.shipped_rate_hz
 
     def next_domain(self) -> int:
@@ -1215,8 +1227,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument('--only', default='', help='comma-separated fault ids (default: all)')
     ap.add_argument('--list', action='store_true', help='list the fault ids and exit')
     ap.add_argument('--rate', type=float, default=None, metavar='HZ',
-                    help='control rate of every row (default: config/common.yaml for the '
-                         f'linked rows, {APART_RATE_HZ:g} Hz for the apart ones)')
+                    help=f'control rate of every row (default: {LINKED_RATE_HZ:g} Hz for '
+                         f'the linked rows, {APART_RATE_HZ:g} Hz for the apart ones; '
+                         'config/common.yaml with --shipped-rig)')
     ap.add_argument('--shipped-rig', action='store_true',
                     help='every row as shipped: the rate of config/common.yaml, the '
                          "stage's default loop-health thresholds (not APART_STAGE)")
