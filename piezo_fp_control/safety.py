@@ -327,6 +327,10 @@ class Interlock:
         self._refused_run = 0
         self.counts = {'refused_out_of_range': 0, 'refused_step': 0, 'slew_limited': 0,
                        'trips': 0}
+        #: the largest change of the applied voltage from one period to the next [V]: what
+        #: the slew limit bounds, measured where the voltage is applied (a record that misses
+        #: samples cannot show it)
+        self.max_step_v = 0.0
 
     def set_params(self, params: InterlockParams) -> None:
         """New limits (validated, with the safe voltage inside [v_min, v_home])."""
@@ -380,7 +384,8 @@ class Interlock:
             target = self.target if target_v is None else target_v
             rate = self.p.slew_rate_v_per_s
         step = rate * self.dt
-        dv = target - self.voltage
+        before = self.voltage
+        dv = target - before
         if dv > step:
             self.voltage += step
             self.limit = 1
@@ -392,6 +397,9 @@ class Interlock:
             self.limit = 0
         if self.limit and not self.tripped:
             self.counts['slew_limited'] += 1
+        change = abs(self.voltage - before)
+        if change > self.max_step_v:
+            self.max_step_v = change
         return self.voltage
 
     def observe(self, position_m: float, force_n: float) -> None:
@@ -437,7 +445,8 @@ class Interlock:
 
     def status(self) -> dict:
         """Counts and state for diagnostics and the record."""
-        out = {'interlock': 'tripped' if self.tripped else 'armed'}
+        out = {'interlock': 'tripped' if self.tripped else 'armed',
+               'max_step_v': self.max_step_v}
         out.update(self.counts)
         out.update(self.guard.counts)
         if self.reason:

@@ -82,7 +82,10 @@ last one before it, which held at the injection):
   stage starts a new run: its time starts again; the jump between the two is not a step).
   ``max_voltage_step_per_period_v`` divides each step by the periods between the two
   samples' stamps (a real-time stage that catches up publishes one sample for several
-  periods); the slew bar is judged on it.
+  periods, and a lockstep stage that lost its loop runs several periods a tick); the slew
+  bar is judged on it, and on ``stage_max_step_v``: the largest change from one period to the
+  next that the stage's interlock applied (``max_step_v`` of its ``/diagnostics`` status,
+  1 Hz: up to its last report before the row ended), which no gap in the record hides.
 * ``slew_limit_v_per_sample``: the stage's parameter ``slew_rate_v_per_s`` (its
   ``get_parameters`` service) divided by its ``control_rate_hz``; null when the stage has no
   such parameter (or 0: no limit).
@@ -406,6 +409,10 @@ def judge(row: dict, outcome_rule: str, retract: bool, force_bar_n: float,
         why.append('the stage has no slew limit (no parameter slew_rate_v_per_s)')
     elif step is not None and step > slew * (1.0 + 1e-9):
         why.append(f'voltage step {step:.3g} V a period > slew limit {slew:.3g} V')
+    stage_step = row.get('stage_max_step_v')
+    if slew is not None and stage_step is not None and stage_step > slew * (1.0 + 1e-9):
+        why.append(f'the stage applied a step of {stage_step:.3g} V in one period > slew '
+                   f'limit {slew:.3g} V')
     reaction = row.get('reaction_s')
     if row.get('stage_back') is False:
         why.append('the stage did not run again within the row')
@@ -478,6 +485,9 @@ class Observer:
         node.create_subscription(Vector3Stamped, 'voltage_applied', self.on_applied,
                                  SAMPLE_QOS)
         node.create_subscription(Header, 'loop_status', self.on_loop, LATCHED_QOS)
+        from diagnostic_msgs.msg import DiagnosticArray
+        self.stage_max_step_v: float | None = None
+        node.create_subscription(DiagnosticArray, '/diagnostics', self.on_diagnostics, 50)
         node.create_subscription(Header, 'phase', self.on_phase, LATCHED_QOS)
         node.create_subscription(Header, 'outcome', self.on_outcome, LATCHED_QOS)
         # the rogue's publisher is made when it starts: before, the stage sees one publisher
@@ -525,6 +535,21 @@ class Observer:
         src = msg.header.frame_id
         if src != self.rogue_source and src not in self.sources:
             self.sources.append(src)
+
+    def on_diagnostics(self, msg) -> None:
+        """The stage's interlock reports the largest voltage change it applied from one
+        period to the next (``max_step_v``; a restarted stage starts again from 0).
+        """
+        for st in msg.status:
+            if st.name.endswith('nanocube_sim: interlock'):
+                for kv in st.values:
+                    if kv.key == 'max_step_v':
+                        try:
+                            value = float(kv.value)
+                        except ValueError:
+                            continue
+                        if self.recording and math.isfinite(value):
+                            self.stage_max_step_v = max(self.stage_max_step_v or 0.0, value)
 
     def on_loop(self, msg) -> None:
         if self.recording:
@@ -941,6 +966,9 @@ def _run_dds_row(spec: FaultSpec, ctx: Context, clock: str, attempt: int, rt: in
     row['reaction_from'] = spec.reaction_from
     row['outcome'] = obs.outcome[1] if obs.outcome else None
     row['loop_status'] = [text for _, text in obs.loop]
+    # the largest per-period change the stage itself applied (its 1 Hz diagnostics: what
+    # came before the row ended), beside the figures from the record
+    row['stage_max_step_v'] = obs.stage_max_step_v
     row['samples'] = len(obs.truth_t)
     stamps = np.array(obs.truth_stamp)
     row['stage_runs'] = int(stage_runs(stamps)[-1] + 1) if stamps.size else 0

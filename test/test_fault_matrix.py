@@ -243,3 +243,11 @@ def test_rogue_row_figures_are_finite(two_rows):
         assert math.isfinite(r['reaction_s']) and r['reaction_s'] >= 0.0
     assert r['rogue_sent'] > 0                   # the fault was injected
     assert (out / r['logs'] / 'record.npz').exists()
+
+
+def test_a_step_the_stage_reports_beyond_the_slew_limit_misses_the_bar():
+    row = {'peak_force_n': 0.1, 'slew_limit_v_per_sample': 0.15,
+           'max_voltage_step_per_period_v': 0.1, 'reaction_s': 0.5, 'outcome': 'aborted: x'}
+    assert fm.judge(dict(row, stage_max_step_v=0.15), 'abort', True, 0.165, 1.0) == []
+    why = fm.judge(dict(row, stage_max_step_v=0.3), 'abort', True, 0.165, 1.0)
+    assert len(why) == 1 and 'the stage applied a step of 0.3 V' in why[0]

@@ -243,3 +243,14 @@ def test_the_outcome_names_the_fault(matrix, fault, words):
                                    'live_switch_threshold_in_contact'])
 def test_live_settings_in_contact_are_refused(matrix, fault):
     assert matrix[fault]['protection'].startswith('setting refused'), matrix[fault]
+
+
+def test_the_interlock_reports_its_largest_step_per_period():
+    lock = make_interlock()
+    assert lock.status()['max_step_v'] == 0.0
+    assert lock.admit(lock.voltage + 1.0) is None
+    for _ in range(100):
+        lock.output()
+    per_period = lock.p.slew_rate_v_per_s / RATE
+    assert lock.max_step_v == pytest.approx(per_period)
+    assert lock.status()['max_step_v'] == lock.max_step_v
