@@ -200,6 +200,10 @@ APART_STAGE = {'health_window_samples': 250, 'degraded_fraction': 0.5, 'degraded
 #: stage tripped a healthy loop. A lockstep row's reaction bar has this timeout as its
 #: detection (``reaction_limit_s``; 2.6 s on the default object).
 LOCKSTEP_STAGE = {'command_timeout_s': 1.0}
+#: The controller of a lockstep fallback row: the lost sequencer is taken after 1 s of lost
+#: liveliness (the shipped lockstep 2 s spares a loaded test host), the same trade-off as the
+#: stage's command timeout above; the reaction bar stays that of the lockstep rows.
+LOCKSTEP_CONTROLLER = {'sequencer_grace_s': 1.0}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -820,12 +824,15 @@ cell_task:
         # shipped 2 s is for slow hosts in tests, where a pause only slows the run)
         lines = ['nanocube_sim:\n  ros__parameters:\n']
         lines += [f'    {k}: {v!r}\n' for k, v in LOCKSTEP_STAGE.items()]
+        lines += ['fp_controller:\n  ros__parameters:\n']
+        lines += [f'    {k}: {v!r}\n' for k, v in LOCKSTEP_CONTROLLER.items()]
         rig = [_write(os.path.join(rowdir, 'rig.yaml'), ''.join(lines))]
     cfg = {n: os.path.join(CONFIG, f'{n}.yaml') for n in LOOP + ('cell_task',)}
     return {
         'nanocube_sim': common + [cfg['nanocube_sim'], run] + rig,
         'pi_compensator': common + [cfg['pi_compensator'], ctx.weights, run],
-        'fp_controller': common + [cfg['fp_controller'], run],
+        'fp_controller': common + [cfg['fp_controller'], run] + (
+            rig if clock == 'lockstep' else []),
         'cell_task': common + [cfg['cell_task'], run],
     }
 
@@ -892,7 +899,8 @@ def _run_dds_row(spec: FaultSpec, ctx: Context, clock: str, attempt: int, rt: in
     row = {'fault': spec.fault, 'layout': spec.layout, 'clock': clock, 'rate_hz': rate,
            'domain': domain, 'description': spec.description}
     if os.path.exists(os.path.join(rowdir, 'rig.yaml')):
-        row['rig'] = dict(LOCKSTEP_STAGE if clock == 'lockstep' else APART_STAGE)
+        row['rig'] = dict(LOCKSTEP_STAGE, **LOCKSTEP_CONTROLLER) if clock == 'lockstep' \
+            else dict(APART_STAGE)
     t_start = time.monotonic()
     t_fault = t_back = None
     run_at_fault = 0

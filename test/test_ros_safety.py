@@ -180,6 +180,7 @@ def test_a_killed_sequencer_in_the_hold_makes_the_controller_end_the_cycle(peer)
     words = outcomes[0].frame_id
     assert words.startswith('aborted: lost a loop member: sequencer lost'), words
     assert 'the controller retracted' in words
-    # the lease plus the grace, and the 1 s diagnostics this test reads are not in it: a bound
-    # with room for a loaded host, not a timing measurement
-    assert waited < SEQUENCER_LEASE_S + 0.1 + 5.0, waited
+    # the lease plus the grace (lockstep's), with room for a loaded host: a bound, not a
+    # timing measurement
+    from piezo_fp_control.ros.controller_node import SEQUENCER_GRACE_LOCKSTEP_S
+    assert waited < SEQUENCER_LEASE_S + SEQUENCER_GRACE_LOCKSTEP_S + 5.0, waited

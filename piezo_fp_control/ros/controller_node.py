@@ -67,6 +67,10 @@ READ_ONLY = ('control_rate_hz', 'nominal_stiffness_n_per_m', 'f_p2f_n', 'stage_m
 RESTART_NS = 500_000_000
 #: With the sequencer lost and no stage sample coming, its outcome goes out after this [s].
 SEQUENCER_OUTCOME_WAIT_S = 1.0
+#: The lockstep default of ``sequencer_grace_s`` [s]: a lockstep run on a loaded test host
+#: (CI with other runs on 2 cores, load 6-8) saw the sequencer's liveliness lapse while it
+#: was alive, which 0.1 s took for a dead sequencer. A lockstep cycle slows with its host.
+SEQUENCER_GRACE_LOCKSTEP_S = 2.0
 
 
 class FpController(Node):
@@ -111,10 +115,13 @@ class FpController(Node):
                                  LATCHED_QOS)
         self.create_subscription(JointTrajectory, 'reference/force', self.on_force_ref,
                                  LATCHED_QOS)
+        lockstep = self.get_parameter('clock_mode').value != 'realtime'
         self.sequencer_grace_s = declare_extra(
-            self, 'sequencer_grace_s', 0.1, 'the sequencer (cell_task) lost (its liveliness '
-            'on phase, lease 0.4 s) for this long during a cycle trips the controller: it '
-            'retracts and publishes the outcome [s]', 0.0, 5.0, read_only=False)
+            self, 'sequencer_grace_s', SEQUENCER_GRACE_LOCKSTEP_S if lockstep else 0.1,
+            'the sequencer (cell_task) lost (its liveliness on phase, lease 0.4 s) for this '
+            'long during a cycle trips the controller: it retracts and publishes the outcome '
+            '(default 0.1 s in real time, 2 s in lockstep, which a loaded test host slows) '
+            '[s]', 0.0, 10.0, read_only=False)
         self._sequencer_alive = False
         self._sequencer_lost_wall: float | None = None
         self._sequencer_reported = False
