@@ -411,10 +411,14 @@ def make_object(p: StageParams) -> ObjectModel:
 
 
 def _discretize(m: float, c: float, k: float, dt: float) -> tuple:
-    """Exact ZOH discretization of ``m x'' + c x' + k x = f``: (Phi, Gamma) as tuples."""
+    """Exact ZOH discretization of ``m x'' + c x' + k x = f``: (Phi, Gamma) as tuples.
+
+    Python floats (the same doubles): a NumPy scalar here would turn every later operation
+    on the state into NumPy scalar arithmetic, several times slower for the same result.
+    """
     a = np.array([[0.0, 1.0, 0.0], [-k / m, -c / m, 1.0 / m], [0.0, 0.0, 0.0]])
-    e = expm(a * dt)
-    return (e[0, 0], e[0, 1], e[1, 0], e[1, 1]), (e[0, 2], e[1, 2])
+    e = expm(a * dt).tolist()
+    return (e[0][0], e[0][1], e[1][0], e[1][1]), (e[0][2], e[1][2])
 
 
 class Stage:
