@@ -101,6 +101,26 @@ class PlayBank:
                 total += weights[i] * zi
         return total
 
+    def advance(self, x: float, weights: Sequence[float]) -> float:
+        """:meth:`step` with weights, into a new state list: the previous one (``_z`` before
+        the call) is left as it was, so a caller may keep it without copying it.
+        """
+        total = 0.0
+        z = []
+        append = z.append
+        for r, zi, w in zip(self._r, self._z, weights):
+            lo = x - r
+            if zi < lo:
+                zi = lo
+            else:
+                hi = x + r
+                if zi > hi:
+                    zi = hi
+            append(zi)
+            total += w * zi
+        self._z = z
+        return total
+
     def run(self, x: Sequence[float]) -> np.ndarray:
         """Outputs for a whole sequence, shape ``(len(x), n)``; the state advances."""
         x = np.asarray(x, dtype=float)
@@ -198,8 +218,9 @@ class DeadZoneMap:
         if isinstance(h, float) or np.ndim(h) == 0:
             out = self._s0 * h
             for dk, dsk in zip(self._d_list, self._ds_list):
-                if h > dk:
-                    out += dsk * (h - dk)
+                if not h > dk:          # the breakpoints increase: no later one counts
+                    break
+                out += dsk * (h - dk)
             return out
         h = np.asarray(h, dtype=float)
         return self._s0 * h + np.maximum(h[..., None] - self.d, 0.0) @ self._ds
@@ -308,10 +329,10 @@ class InverseModifiedPI:
     def step(self, y: float) -> float:
         """Voltage that produces displacement ``y`` (m), given the history."""
         q = self.shape_inv(y) - self._offset
-        self._prev_z = list(self.bank._z)
+        self._prev_z = self.bank._z             # advance() leaves this list as it is
         self._prev_q = self._q
         self._q = q
-        return self._w0 * q + self.bank.step(q, self._w)
+        return self._w0 * q + self.bank.advance(q, self._w)
 
     def forward_state(self, previous: bool = False) -> np.ndarray:
         """Forward play states ``[v, z_1..z_n]`` equivalent to the memory (now or before the

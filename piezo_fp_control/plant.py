@@ -33,6 +33,7 @@ SI-12-0.12 calibration (1/320 N resolution, +/-17 N range). See ``config/nanocub
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 
 import numpy as np
@@ -410,11 +411,14 @@ def make_object(p: StageParams) -> ObjectModel:
     return OBJECT_MODELS[p.object_model](p)
 
 
+@functools.lru_cache(maxsize=64)
 def _discretize(m: float, c: float, k: float, dt: float) -> tuple:
     """Exact ZOH discretization of ``m x'' + c x' + k x = f``: (Phi, Gamma) as tuples.
 
     Python floats (the same doubles): a NumPy scalar here would turn every later operation
     on the state into NumPy scalar arithmetic, several times slower for the same result.
+    Cached (a pure function of its arguments): ``scipy.linalg.expm`` takes milliseconds, and
+    every run makes a few stages with the same parameters.
     """
     a = np.array([[0.0, 1.0, 0.0], [-k / m, -c / m, 1.0 / m], [0.0, 0.0, 0.0]])
     e = expm(a * dt).tolist()
@@ -494,23 +498,31 @@ class Stage:
         return p00 * x + p01 * xd + g0 * f, p10 * x + p11 * xd + g1 * f
 
     def _period(self, drive: float) -> None:
-        """Integrate one control period with the drive force ``K H(v)`` held."""
+        """Integrate one control period with the drive force ``K H(v)`` held.
+
+        The contact test is :meth:`contact_force` > 0 and each advance :meth:`_advance`,
+        written out on the common path (a regime that holds over the period).
+        """
         p = self.p
         x, xd = self.x, self.xd
         if not self._linear:
             self._period_hereditary(drive)
             return
         if not p.object_enabled:
-            self.x, self.xd = self._advance(x, xd, self._free, drive)
+            (p00, p01, p10, p11), (g0, g1) = self._free
+            self.x, self.xd = p00 * x + p01 * xd + g0 * drive, p10 * x + p11 * xd + g1 * drive
             return
         xc = p.object_position_m
         preload = p.object_stiffness_n_per_m * xc
-        contact = self._in_contact(x, xd)
-        if contact:
-            nx, nxd = self._advance(x, xd, self._cont, drive + preload)
-            same = self._in_contact(nx, nxd)
+        force = self.object.force
+        if x - xc > 0.0 and force(x - xc, xd) > 0.0:
+            (p00, p01, p10, p11), (g0, g1) = self._cont
+            u = drive + preload
+            nx, nxd = p00 * x + p01 * xd + g0 * u, p10 * x + p11 * xd + g1 * u
+            same = nx - xc > 0.0 and force(nx - xc, nxd) > 0.0
         else:
-            nx, nxd = self._advance(x, xd, self._free, drive)
+            (p00, p01, p10, p11), (g0, g1) = self._free
+            nx, nxd = p00 * x + p01 * xd + g0 * drive, p10 * x + p11 * xd + g1 * drive
             same = nx < xc
         if not same:
             # The regime changes inside the period: fixed physics sub-steps, each exact.
@@ -533,7 +545,14 @@ class Stage:
         p = self.p
         if not math.isfinite(voltage):
             raise ValueError(f'voltage must be finite, got {voltage!r}')
-        v = min(max(voltage, p.v_min_v), p.v_max_v)
+        lo, hi = p.v_min_v, p.v_max_v
+        v = lo if voltage < lo else (hi if voltage > hi else voltage)
+        if not held_substeps:                  # the common case, as below with m = 0
+            self.voltage = v
+            self._period(p.stiffness_n_per_m * self.hyst.step(v))
+            self.k += 1
+            self.t = self.k * self.dt
+            return self.measure()
         m = min(max(int(held_substeps), 0), self.n_sub)
         if m == 0 or m == self.n_sub:
             if m == 0:
@@ -605,12 +624,20 @@ class Stage:
     def measure(self) -> StageOutput:
         """Sensor readings of the current state (consumes one noise sample per sensor)."""
         p = self.p
-        pos = self.x + p.position_noise_m * self._pos_noise.next()
-        if p.position_resolution_m > 0:
-            pos = round(pos / p.position_resolution_m) * p.position_resolution_m
-        f_true = self.contact_force(self.x, self.xd)
-        force = self._raw_force(f_true) - self.force_offset_n
-        return StageOutput(pos, force, self.x, self.xd, f_true, self.hyst.output())
+        x, xd = self.x, self.xd
+        pos = x + p.position_noise_m * self._pos_noise.next()
+        res = p.position_resolution_m
+        if res > 0:
+            pos = round(pos / res) * res
+        f_true = self.contact_force(x, xd)
+        # _raw_force, written out
+        raw = f_true + p.force_bias_n + p.force_noise_n * self._force_noise.next()
+        res = p.force_resolution_n
+        if res > 0:
+            raw = round(raw / res) * res
+        span = p.force_range_n
+        raw = -span if raw < -span else (span if raw > span else raw)
+        return StageOutput(pos, raw - self.force_offset_n, x, xd, f_true, self.hyst.output())
 
     def _raw_force(self, f_true: float) -> float:
         p = self.p

@@ -178,19 +178,21 @@ class SensorGuard:
         self._stuck_from_m = 0.0
         self.counts = {'rejected_position': 0, 'rejected_force': 0}
 
-    def _plausible(self, value: float, last: float | None, low: float, high: float,
-                   jump: float) -> bool:
-        if not math.isfinite(value) or value < low or value > high:
-            return False
-        return last is None or abs(value - last) <= jump
-
     def check(self, position_m: float, force_n: float) -> tuple[float, float, bool]:
-        """One sample in; returns (position, force, accepted both)."""
+        """One sample in; returns (position, force, accepted both).
+
+        A value is plausible when finite, inside its range and within its jump limit of the
+        last accepted value (the first one: any value in range).
+        """
         p = self.p
-        ok_x = self._plausible(position_m, self.position_m, p.plausible_position_min_m,
-                               p.plausible_position_max_m, p.position_jump_limit_m)
-        ok_f = self._plausible(force_n, self.force_n, -p.plausible_force_max_n,
-                               p.plausible_force_max_n, p.force_jump_limit_n)
+        isfinite = math.isfinite
+        last_x, last_f = self.position_m, self.force_n
+        ok_x = (isfinite(position_m) and p.plausible_position_min_m <= position_m
+                <= p.plausible_position_max_m
+                and (last_x is None or abs(position_m - last_x) <= p.position_jump_limit_m))
+        high_f = p.plausible_force_max_n
+        ok_f = (isfinite(force_n) and -high_f <= force_n <= high_f
+                and (last_f is None or abs(force_n - last_f) <= p.force_jump_limit_n))
         if ok_x:
             self._rej_pos = 0
         else:

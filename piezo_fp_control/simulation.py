@@ -404,7 +404,7 @@ def run_experiment(cfg: SimConfig, model: ModifiedPI,
         if h_sensor:
             meas = h_sensor(k * dt, phase, meas)
         interlock.observe(meas.position_m, meas.force_n)
-        drive = DriveState(limit=interlock.limit_sign())
+        drive = _DRIVE_LIMITS[interlock.limit_sign()]
         if progress and k % report_every == 0:
             progress(t, n_max * dt)
     wall = time.perf_counter() - wall0
@@ -424,6 +424,11 @@ def run_experiment(cfg: SimConfig, model: ModifiedPI,
         'controller_input_rejects': dict(ctrl.guard.counts),
     })
     return series, summary
+
+
+#: The drive states of an applied command by the interlock's limit sign (immutable, so made
+#: once rather than at every sample).
+_DRIVE_LIMITS = {sign: DriveState(limit=sign) for sign in (-1, 0, 1)}
 
 
 def _absorbed_signature(interlock: Interlock, ctrl: FPController) -> int:
