@@ -422,7 +422,9 @@ class FPController:
 
     def _robust_p(self, s: float) -> float:
         p = self.p
-        return p.eta_1_n_s_per_m * s + p.eta_2_n * sat(s / p.boundary_layer_1_m_per_s)
+        r = s / p.boundary_layer_1_m_per_s
+        r = 1.0 if r > 1.0 else (-1.0 if r < -1.0 else r)          # sat, written out
+        return p.eta_1_n_s_per_m * s + p.eta_2_n * r
 
     def _inverse_robust_p(self, target: float) -> float:
         """The S_p at which the robust position term equals ``target`` (it is monotone)."""
@@ -448,7 +450,9 @@ class FPController:
 
     def _robust_f(self, s: float) -> float:
         p = self.p
-        return -p.eta_3_n * sat(s / p.boundary_layer_2_m_per_s) - p.eta_4_n_s_per_m * s
+        r = s / p.boundary_layer_2_m_per_s
+        r = 1.0 if r > 1.0 else (-1.0 if r < -1.0 else r)          # sat, written out
+        return -p.eta_3_n * r - p.eta_4_n_s_per_m * s
 
     # -- one sample ---------------------------------------------------------------------------
     def period(self, t: float) -> float | None:
@@ -591,7 +595,8 @@ class FPController:
             self.x_ref, self.v_ref = xd, vd
         self.last_u = u
         out = ControlOutput(u, mode, switched, self.x_ref, self.v_ref, fd, s_p, s_f,
-                            self.drive_limited_s, fault_code(self.fault))
+                            self.drive_limited_s,
+                            fault_code(self.fault) if self.fault else 0)
         self._last_out = out
         return out
 

@@ -1,7 +1,9 @@
 """Speed of the in-process core: the whole experiment and each component per control step.
 
 Usage: .venv/bin/python scripts/benchmark_core.py [--repeat N]
-Prints a table; the issue's bar is 20x faster than real time (aim 100x).
+Prints a table; issue 10's bar is the median "sim s per wall s" >= 100x. The same per CPU
+second of this process is printed beside it: on a loaded host the wall figure falls with the
+load, the CPU one much less.
 """
 
 from __future__ import annotations
@@ -35,11 +37,14 @@ def main() -> None:
     t0 = time.perf_counter()
     result, _, _ = run_identification(cfg.stage, cfg.identify)
     t_ident = time.perf_counter() - t0
-    factors, walls = [], []
+    factors, walls, cpu_factors = [], [], []
     for _ in range(args.repeat):
+        c0 = time.process_time()
         _, s = run_experiment(cfg, result.model)
+        cpu = time.process_time() - c0
         factors.append(s['realtime_factor'])
         walls.append(s['wall_time_s'])
+        cpu_factors.append(s['sim_time_s'] / cpu if cpu > 0 else float('inf'))
     sim = s['sim_time_s']
     stage = Stage(cfg.stage)
     comp = Compensator(result.model, cfg.compensator)
@@ -63,6 +68,8 @@ def main() -> None:
     label = f'sim s per wall s (median of {args.repeat})'
     print(f'{label:40s} {statistics.median(factors):10.1f} x')
     print(f'{"sim s per wall s (best)":40s} {max(factors):10.1f} x')
+    label = f'sim s per CPU s (median of {args.repeat})'
+    print(f'{label:40s} {statistics.median(cpu_factors):10.1f} x')
     for name, us in rows:
         print(f'{name:40s} {us:10.2f} us')
     print(f'{"loop budget at 1 kHz for 100x":40s} {10.0:10.2f} us')
