@@ -47,9 +47,9 @@ def build_parser() -> argparse.ArgumentParser:
                     'The plots are drawn by stage_report --series DIR/series.npz.',
         epilog='exit status: 0 a completed cycle within the bars, 3 otherwise (the reason is '
                'printed), 2 bad input')
-    ap.add_argument('--out', default='out/sim', metavar='DIR',
+    ap.add_argument('--out', metavar='DIR',
                     help='output directory for series.npz, summary.json, pi_weights.yaml '
-                         '(default: %(default)s)')
+                         '(default: out/sim; out/sweep with --sweep)')
     ap.add_argument('--params-file', action='append', default=[], metavar='YAML',
                     help='ROS 2 params file(s) to use instead of the config directory; '
                          'repeat for several (later ones override)')
@@ -71,6 +71,21 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument('--no-progress', action='store_true',
                     help='no progress bar (it is shown only on a terminal anyway)')
     ap.add_argument('--quiet', action='store_true', help='print only errors')
+    sw = ap.add_argument_group(
+        'sweep', 'simulate --sweep runs object presets x noise seeds x approach speeds in '
+        'parallel (each run as simulate --object P --seed S with that approach speed; '
+        '--params-file, --config, --weights and --set apply to every run), prints the '
+        'table (worst case over the seeds) and writes DIR/sweep.csv (the table) and '
+        'DIR/sweep_runs.csv (one row per run); default DIR out/sweep')
+    sw.add_argument('--sweep', action='store_true', help='run the sweep instead of one run')
+    sw.add_argument('--presets', metavar='NAME,...',
+                    help='object presets (default: every config/objects/*.yaml)')
+    sw.add_argument('--seeds', default='1-20', metavar='LIST',
+                    help='noise seeds, e.g. 1-20 or 7,11,12 (default: %(default)s)')
+    sw.add_argument('--speeds-um-per-s', default='20,100', metavar='LIST',
+                    help='approach speeds in um/s (default: %(default)s)')
+    sw.add_argument('--jobs', type=int, metavar='N',
+                    help='worker processes (default: the number of CPUs)')
     return ap
 
 
@@ -139,6 +154,9 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     show = not args.no_progress and not args.quiet and sys.stderr.isatty()
     say = (lambda *a: None) if args.quiet else print
+    if args.sweep:
+        return _sweep(args, show, say)
+    args.out = args.out or 'out/sim'
     try:
         files = _files(args)
         if args.object:
@@ -203,6 +221,62 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print('simulate: interrupted', file=sys.stderr)
         return 130
+
+
+def _sweep(args, show: bool, say) -> int:
+    """``simulate --sweep``: see :mod:`.sweep`."""
+    from . import sweep
+    from .simulation import object_presets
+    out = args.out or 'out/sweep'
+    bar = None
+    try:
+        for flag, value in (('--object', args.object), ('--seed', args.seed)):
+            if value is not None:
+                raise ConfigError(flag, 'not with --sweep (use --presets, --seeds)')
+        if args.jobs is not None and args.jobs < 1:
+            raise ConfigError('--jobs', f'must be >= 1, got {args.jobs}')
+        presets = (args.presets.split(',') if args.presets
+                   else object_presets(args.config))
+        if not presets:
+            raise ConfigError('--presets', 'no object presets found')
+        runs = sweep.plan(presets, sweep.parse_seeds(args.seeds),
+                          sweep.parse_speeds(args.speeds_um_per_s))
+        os.makedirs(out, exist_ok=True)
+        t0 = time.perf_counter()
+
+        def progress(done: int, total: int) -> None:
+            nonlocal bar
+            if bar is None:                  # made after the worker pool (not forked with it)
+                bar = _Progress(show, 'sweep', float(total), 'jobs')
+            bar(float(done), float(total))
+
+        rows = sweep.run_sweep(runs, _files(args), args.config, _overrides(args.set, None),
+                               args.weights, args.jobs, progress)
+        if bar is not None:
+            bar.close()
+        table = sweep.aggregate(rows)
+        sweep.write_csv(os.path.join(out, 'sweep_runs.csv'), rows, sweep.RUN_COLUMNS)
+        sweep.write_csv(os.path.join(out, 'sweep.csv'), table, sweep.TABLE_COLUMNS)
+        say(sweep.format_table(table))
+        if all(r['ci_fitted'] is None for r in rows):
+            say('CI cover: - (no characterization module: no fit)')
+        say(f'{len(rows)} runs in {time.perf_counter() - t0:.1f} s; wrote {out}/sweep.csv '
+            'and sweep_runs.csv')
+        failed = [r for r in rows if not r['within_bars']]
+        if failed:
+            print(f'simulate: {len(failed)} of {len(rows)} runs did not complete within the '
+                  'figures (sweep_runs.csv: within_bars)', file=sys.stderr)
+            return 3
+        return 0
+    except (ConfigError, IdentificationError, OSError) as exc:
+        print(f'simulate: error: {exc}', file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print('simulate: interrupted', file=sys.stderr)
+        return 130
+    finally:
+        if bar is not None:
+            bar.close()
 
 
 def save_params(path: str, nodes: dict) -> None:
