@@ -513,7 +513,7 @@ class FPController:
             if fault is None and self.unapplied_s > p.stage_unresponsive_s:
                 fault = (f'stage not applying the commands for {self.unapplied_s:.3f} s '
                          f'(stage_unresponsive_s {p.stage_unresponsive_s:g})')
-        if fault is None and self.mode is Mode.FORCE and \
+        if fault is None and self.supervisor.mode is Mode.FORCE and \
                 position_m > self.x_sw + self.guard.p.max_indentation_m:
             fault = (f'indentation beyond the limit: tip {(position_m - self.x_sw) * 1e6:.1f} '
                      'um past the contact point')

@@ -200,11 +200,14 @@ class NoiseStream:
 
     def next(self) -> float:
         """The next N(0, 1) sample."""
-        if self._i >= len(self._buf):
+        i = self._i
+        try:
+            x = self._buf[i]
+        except IndexError:                   # the block is used up (or none yet)
             self._buf = self._rng.standard_normal(self._block).tolist()
-            self._i = 0
-        x = self._buf[self._i]
-        self._i += 1
+            i = 0
+            x = self._buf[0]
+        self._i = i + 1
         return x
 
 
