@@ -12,6 +12,9 @@ a caption that says what is drawn:
   desired -> actual displacement of the open-loop compensated stage on a trajectory the fit
   did not see, on the same displacement axis, labelled with its residual.
 
+``characterization``: the object fitted to the measured record (:mod:`.characterization`),
+also as ``characterization.json``.
+
 ``report/index.html`` shows them with the summary table, the run's parameters and
 provenance; ``report/summary.json`` holds every key of ``summary.json`` that a run's record
 can give. The run's parameters (F_P2F, F_d, the rate, the nominal stiffness, the weights
@@ -287,6 +290,9 @@ def write_index(out: str, summary: dict, params: dict | None, figures: list[str]
         'force': 'Contact force, true and measured, and its reference in force mode.',
         'errors': 'Errors e = reference − actual, true and measured.',
         'hysteresis': 'Hysteresis before and after compensation (open loop).',
+        'characterization': 'The object fitted to the measured record '
+                            '(characterization.json): force against indentation, creep '
+                            'in the hold.',
     }
     pngs = [os.path.basename(p) for p in figures if p.endswith('.png')]
     figs = ''.join(f'<figure><img src="{p}" alt="{p}"><figcaption>'
@@ -343,6 +349,15 @@ def _openloop(params) -> tuple[dict | None, np.ndarray | None]:
     traces: dict = {}
     open_loop_check(model, stage, traces=traces)
     return traces, np.asarray(model.pi.thresholds)
+
+
+def _stage_params(params) -> dict | None:
+    """The stage's parameters of a run (``nanocube_sim`` over ``/**``), or None."""
+    if not params or 'nanocube_sim' not in params:
+        return None
+    merged = dict(params.get('/**', {}))
+    merged.update(params['nanocube_sim'])
+    return merged
 
 
 def _json_clean(obj):
@@ -413,6 +428,16 @@ def main(argv: list[str] | None = None) -> int:
             json.dump(_json_clean(summary), handle, indent=2)
         openloop, thresholds = _openloop(params)
         paths = make_figures(series, events, args.out, ident, openloop, thresholds)
+        stage = _stage_params(params)
+        if stage is None:
+            notes.append('no characterization: the run has no nanocube_sim parameters (the '
+                         'object model to fit)')
+        else:
+            from .simulate_main import write_characterization
+            notes.append(write_characterization(args.out, series, stage))
+            png = os.path.join(args.out, 'characterization.png')
+            if os.path.exists(png):
+                paths.append(png)
         paths.append(write_index(args.out, summary, params, paths, args.bag or args.series))
     except (OSError, ValueError, KeyError) as exc:
         print(f'stage_report: error: {exc}', file=sys.stderr)

@@ -1,8 +1,9 @@
 """``simulate``: the whole experiment in one process, no ROS needed.
 
 Identification (or weights from a file), the open-loop compensation check, then one
-five-phase cycle. Writes ``series.npz``, ``summary.json``, ``pi_weights.yaml`` and
-``identification.npz`` into ``--out``.
+five-phase cycle, and the object's characterization fitted to the measured record
+(:mod:`.characterization`). Writes ``series.npz``, ``summary.json``, ``pi_weights.yaml``,
+``identification.npz``, ``characterization.json`` and ``characterization.png`` into ``--out``.
 """
 
 from __future__ import annotations
@@ -190,6 +191,7 @@ def main(argv: list[str] | None = None) -> int:
         with open(os.path.join(args.out, 'summary.json'), 'w', encoding='utf-8') as handle:
             json.dump(_clean(summary), handle, indent=2)
         say(_table(summary))
+        say(write_characterization(args.out, series, dataclasses.asdict(cfg.stage)))
         say(f'wrote {args.out}/summary.json and series.npz')
         failures = figure_failures(summary, cfg.task.desired_force_n)
         if failures:
@@ -203,6 +205,31 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print('simulate: interrupted', file=sys.stderr)
         return 130
+
+
+def write_characterization(out: str, series: dict, stage: dict, truth: bool = True) -> str:
+    """Fit the object to the run's measured record (:func:`.characterize_series`) and write
+    ``characterization.json`` and ``characterization.png`` into ``out``; returns a line
+    that says what was fitted. A record that cannot be fitted (no contact: an aborted
+    approach) gets a ``characterization.json`` with its ``error`` and no figure.
+    """
+    from .characterization import characterize_series, plot_characterization
+    path = os.path.join(out, 'characterization.json')
+    try:
+        result = characterize_series(series, stage, truth=truth)
+    except (ValueError, np.linalg.LinAlgError) as exc:
+        with open(path, 'w', encoding='utf-8') as handle:
+            json.dump({'model': stage.get('object_model'), 'error': str(exc)}, handle,
+                      indent=2)
+        return f'characterization: not fitted: {exc}'
+    doc = result.to_json()
+    with open(path, 'w', encoding='utf-8') as handle:
+        json.dump(_clean(doc), handle, indent=2)
+    plot_characterization(result, os.path.join(out, 'characterization.png'))
+    return 'characterization (' + result.model + '): ' + ', '.join(
+        f'{name} {entry["value"]:.4g} [{entry["ci95"][0]:.4g}, {entry["ci95"][1]:.4g}]'
+        + (f' (truth {entry["truth"]:.4g})' if 'truth' in entry else '')
+        for name, entry in doc['parameters'].items())
 
 
 def save_params(path: str, nodes: dict) -> None:

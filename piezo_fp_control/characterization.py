@@ -1,0 +1,575 @@
+"""The mechanical result of a cycle: the object's contact point and parameters, fitted to the
+recorded measured signals, each with a 95 % interval.
+
+Inputs: the time (s), the measured position (m), the measured, tared force (N) and the task's
+phase of every sample, nothing else: never the plant's ground truth. The model to fit and
+the indenter's radius R and Poisson ratio nu (known to a lab: they are the indenter's and
+the material's) come from the run's parameters, as ``object_model``,
+``object_indenter_radius_m`` and ``object_poisson_ratio``.
+
+Window. From the first sample of the approach to the last of the retraction: the whole
+contact record (loading, the hold as a creep test, unloading) and the free samples on either
+side of it, which pin the contact point (the model says 0 there).
+
+Models, simulated on the *measured* indentation history ``delta = x - x_c`` (the fit sees
+the force that the model would give for the indentation that was measured):
+
+* ``kelvin_voigt``: ``F = k delta + c delta'`` while positive, ``delta'`` the central
+  difference of the measured position; parameters ``contact_position_m``,
+  ``stiffness_n_per_m``, ``damping_n_s_per_m``.
+* ``hertz_sls``: a sphere on a standard linear solid by the Lee-Radok hereditary integral,
+  ``F = A (E_inf psi + (E0 - E_inf) q)``, ``psi = max(delta, 0)^(3/2)``,
+  ``A = 4 sqrt(R) / (3 (1 - nu^2))``, ``q`` the fading memory of ``d psi`` updated exactly
+  between samples for ``psi`` linear over each (``q <- a q + b d psi``, ``a = exp(-h/tau)``,
+  ``b = tau (1 - a) / h``: the plant's own recursion, :class:`.HertzSLS`), the force clamped
+  at >= 0 and 0 out of contact; parameters ``contact_position_m``,
+  ``instantaneous_modulus_pa``, ``relaxed_modulus_pa``, ``relaxation_time_s``.
+
+The fit (:func:`scipy.optimize.least_squares`, unweighted: the force sensor's noise does not
+depend on the force) minimizes the force residual over the window. Starting values: the
+contact point and an effective modulus from a straight line through the loading ramp
+(``F`` or ``F^(2/3)`` against the position), and for the Hertz model the best of a grid of
+relaxation times, the two moduli solved linearly for each (they enter linearly).
+
+The 95 % interval: from the fit's covariance, ``cov = s^2 (J^T J)^-1``, ``J`` the Jacobian
+of the residual at the solution (central differences) and ``s^2 = sum(r^2) / (N - p)`` the
+noise estimated from the residual, times the residual's variance inflation for serial
+correlation (``1 + 2 sum rho_k`` over the lags where the autocorrelation is significant; 1
+for white noise, the sensor's), and the 97.5 % quantile of Student's t with N - p degrees of
+freedom. Not a bootstrap: one fit costs ~0.1 s and the residual is close to white, where
+the two agree.
+
+The force sensor's offset (what the tare left: its resolution and noise make the tare good
+to ~0.1 mN) is fitted with them, as ``force_offset_n`` (reported under ``fit``): the free
+samples pin it, and the parameters are not biased by it.
+
+The dissipated energy is the area of the force-indentation loop,
+``W = sum (F_k + F_k+1) / 2 (x_k+1 - x_k)`` over the samples in contact (by the fitted
+model) and one free sample at either end, of the fitted model's force on the measured
+indentation; its interval is the fit's covariance propagated to ``W`` (central
+differences). Not the loop of the sensor's force: in force control the controller answers
+the force noise with the next motion, so the noise and ``x_k+1 - x_k`` are correlated and
+that loop is biased (by -4.5 % on pdms_sylgard184); it is reported as
+``fit.sensor_loop_area_j``.
+
+Truth (:func:`add_truth`) is reporting only: the plant's parameters (and, for the energy, the
+loop of the ground-truth columns) set beside the fitted values, after the fit.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+from typing import Mapping
+
+import numpy as np
+from scipy import signal, stats
+from scipy.optimize import least_squares
+
+from .supervisor import Phase
+
+__all__ = ['Characterization', 'characterize', 'fit_kelvin_voigt', 'fit_hertz_sls',
+           'hertz_sls_force', 'kelvin_voigt_force', 'hertz_coefficient', 'loop_energy',
+           'add_truth', 'fit_window', 'plot_characterization', 'characterize_series',
+           'UNITS', 'MODELS']
+
+#: Models that can be fitted (the plant's ``object_model`` names).
+MODELS = ('kelvin_voigt', 'hertz_sls')
+
+#: Unit of every parameter of ``characterization.json``.
+UNITS = {'contact_position_m': 'm', 'stiffness_n_per_m': 'N/m',
+         'damping_n_s_per_m': 'N s/m', 'instantaneous_modulus_pa': 'Pa',
+         'relaxed_modulus_pa': 'Pa', 'relaxation_time_s': 's', 'dissipated_energy_j': 'J'}
+
+#: The plant's parameter (``StageParams``) that holds each one's truth.
+TRUTH_KEYS = {'contact_position_m': 'object_position_m',
+              'stiffness_n_per_m': 'object_stiffness_n_per_m',
+              'damping_n_s_per_m': 'object_damping_n_s_per_m',
+              'instantaneous_modulus_pa': 'object_instantaneous_modulus_pa',
+              'relaxed_modulus_pa': 'object_relaxed_modulus_pa',
+              'relaxation_time_s': 'object_relaxation_time_s'}
+
+#: Relaxation times tried for the starting value of the Hertz fit (s).
+TAU_GRID_S = tuple(float(x) for x in np.geomspace(0.03, 30.0, 25))
+
+_FIT_PHASES = (Phase.APPROACH, Phase.LOADING, Phase.HOLD, Phase.UNLOADING, Phase.RETRACT)
+
+
+@dataclasses.dataclass
+class Characterization:
+    """A fit's result: what ``characterization.json`` holds (:meth:`to_json`) and the curves
+    that ``characterization.png`` draws.
+
+    ``values``, ``cov``: the fitted parameters (SI, :data:`UNITS`) in the order of
+    ``names`` and their covariance; ``ci95``: {name: (lo, hi)}; ``curves``: the window's
+    time, measured indentation and force, the model's force and the phase.
+    """
+
+    model: str
+    names: tuple
+    values: np.ndarray
+    cov: np.ndarray
+    ci95: dict
+    residual_rms_n: float
+    n_samples: int
+    variance_inflation: float
+    given: dict
+    curves: dict
+    energy: tuple = (float('nan'), (float('nan'), float('nan')))
+    truth: dict = dataclasses.field(default_factory=dict)
+    force_of: object = None          # the model's force (N) on the window for given values
+    sensor_loop_j: float = float('nan')
+
+    @property
+    def object_names(self) -> tuple:
+        """The object's parameters (``names`` but the sensor's offset)."""
+        return tuple(n for n in self.names if n != 'force_offset_n')
+
+    def value(self, name: str) -> float:
+        """The fitted value of ``name`` (or the dissipated energy)."""
+        if name == 'dissipated_energy_j':
+            return self.energy[0]
+        return float(self.values[self.names.index(name)])
+
+    def to_json(self) -> dict:
+        """The document of ``characterization.json``."""
+        params = {}
+        for name in self.object_names + ('dissipated_energy_j',):
+            lo, hi = self.energy[1] if name == 'dissipated_energy_j' else self.ci95[name]
+            entry = {'value': self.value(name), 'ci95': [float(lo), float(hi)],
+                     'unit': UNITS[name]}
+            if name in self.truth:
+                entry['truth'] = float(self.truth[name])
+            params[name] = entry
+        std = np.sqrt(np.diag(self.cov))
+        corr = self.cov / np.outer(std, std)
+        bias = self.names.index('force_offset_n')
+        return {
+            'model': self.model,
+            'contact_point_m': self.value('contact_position_m'),
+            'given': dict(self.given),
+            'parameters': params,
+            'fit': {'residual_rms_n': self.residual_rms_n, 'n_samples': self.n_samples,
+                    'n_parameters': len(self.names),
+                    'window_s': [float(self.curves['t_s'][0]), float(self.curves['t_s'][-1])],
+                    'variance_inflation': self.variance_inflation,
+                    'force_offset_n': {'value': float(self.values[bias]),
+                                       'ci95': [float(x) for x in self.ci95['force_offset_n']],
+                                       'unit': 'N'},
+                    'sensor_loop_area_j': self.sensor_loop_j,
+                    'correlation': {a: {b: float(corr[i, j]) for j, b in enumerate(self.names)}
+                                    for i, a in enumerate(self.names)}},
+            'interval': 'covariance of the least-squares fit (s^2 (J^T J)^-1, s from the '
+                        'residual, inflated for its serial correlation), Student t 97.5 %; '
+                        "the dissipated energy (the fitted model's loop on the measured "
+                        'indentation): the covariance propagated to it',
+            'inputs': 'measured position, tared measured force, phase (never ground truth)',
+        }
+
+
+def hertz_coefficient(indenter_radius_m: float, poisson_ratio: float) -> float:
+    """``A = 4 sqrt(R) / (3 (1 - nu^2))`` [m^(1/2)]: Hertz's ``F = A E delta^(3/2)``."""
+    return 4.0 * math.sqrt(indenter_radius_m) / (3.0 * (1.0 - poisson_ratio ** 2))
+
+
+def _uniform_step(t_s: np.ndarray) -> float | None:
+    h = np.diff(t_s)
+    if h.size and np.all(np.abs(h - h[0]) <= 1e-6 * h[0]) and h[0] > 0:
+        return float(h[0])
+    return None
+
+
+def _memory(t_s: np.ndarray, psi: np.ndarray, tau_s: float) -> np.ndarray:
+    """``q_k = a q_k-1 + b (psi_k - psi_k-1)``, ``q_0 = psi_0`` (a step at the start)."""
+    dpsi = np.diff(psi, prepend=0.0)
+    h = _uniform_step(t_s)
+    if h is not None:
+        a = math.exp(-h / tau_s)
+        b = tau_s * (1.0 - a) / h
+        q = signal.lfilter([b], [1.0, -a], dpsi[1:], zi=[a * dpsi[0]])[0]
+        return np.concatenate([[dpsi[0]], q])
+    steps = np.diff(t_s)                         # a record with uneven periods
+    a = np.exp(-steps / tau_s)
+    b = np.where(steps > 0, tau_s * (1.0 - a) / np.where(steps > 0, steps, 1.0), 1.0)
+    q = np.empty_like(psi)
+    q[0] = dpsi[0]
+    for k in range(1, psi.size):
+        q[k] = a[k - 1] * q[k - 1] + b[k - 1] * dpsi[k]
+    return q
+
+
+def hertz_sls_force(t_s: np.ndarray, delta_m: np.ndarray, e0_pa: float, e_inf_pa: float,
+                    tau_s: float, a_coef: float) -> np.ndarray:
+    """Force (N) of a Hertz sphere on a standard linear solid for an indentation history
+    (Lee-Radok, the plant's recursion, the memory empty before the first sample; 0 out of
+    contact and clamped at >= 0).
+    """
+    delta = np.asarray(delta_m, dtype=float)
+    pos = np.maximum(delta, 0.0)
+    psi = pos * np.sqrt(pos)
+    q = _memory(np.asarray(t_s, dtype=float), psi, tau_s)
+    f = a_coef * (e_inf_pa * psi + (e0_pa - e_inf_pa) * q)
+    return np.where(delta > 0.0, np.maximum(f, 0.0), 0.0)
+
+
+def kelvin_voigt_force(delta_m: np.ndarray, rate_m_per_s: np.ndarray, stiffness_n_per_m: float,
+                       damping_n_s_per_m: float) -> np.ndarray:
+    """``k delta + c delta'`` clamped at >= 0, 0 out of contact (N)."""
+    delta = np.asarray(delta_m, dtype=float)
+    f = stiffness_n_per_m * delta + damping_n_s_per_m * np.asarray(rate_m_per_s)
+    return np.where(delta > 0.0, np.maximum(f, 0.0), 0.0)
+
+
+def fit_window(phase: np.ndarray | None, n: int) -> np.ndarray:
+    """Indices of the samples fitted: the approach to the retraction (all if no phases)."""
+    if phase is None:
+        return np.arange(n)
+    idx = np.flatnonzero(np.isin(np.asarray(phase), [float(p) for p in _FIT_PHASES]))
+    if not idx.size:
+        raise ValueError('no sample of the approach, loading, hold, unloading or retraction')
+    return np.arange(idx[0], idx[-1] + 1)
+
+
+def _ramp_line(x: np.ndarray, y: np.ndarray, f: np.ndarray) -> tuple[float, float]:
+    """(slope, x-intercept) of ``y`` against ``x`` over the rising samples where the force is
+    between 20 % and 80 % of its peak (up to the peak): the starting contact point.
+    """
+    peak = int(np.argmax(f))
+    fmax = f[peak]
+    sel = np.flatnonzero((f[:peak + 1] > 0.2 * fmax) & (f[:peak + 1] < 0.8 * fmax))
+    if sel.size < 5:
+        raise ValueError('the record holds no loading ramp to start the fit from')
+    slope, icpt = np.polyfit(x[sel], y[sel], 1)
+    if slope <= 0:
+        raise ValueError('the force does not rise with the position on loading')
+    return float(slope), float(-icpt / slope)
+
+
+def _t_quantile(dof: int) -> float:
+    return float(stats.t.ppf(0.975, max(dof, 1)))
+
+
+def _inflation(r: np.ndarray) -> float:
+    """``1 + 2 sum rho_k`` over the leading lags whose autocorrelation exceeds its 95 % band
+    for white noise (``2 / sqrt(N)``), at least 1.
+    """
+    r = r - r.mean()
+    n = r.size
+    var = float(np.dot(r, r)) / n
+    if n < 10 or var <= 0:
+        return 1.0
+    band = 2.0 / math.sqrt(n)
+    total = 0.0
+    for lag in range(1, min(200, n // 4)):
+        rho = float(np.dot(r[:-lag], r[lag:])) / (n * var)
+        if rho <= band:
+            break
+        total += rho
+    return max(1.0, 1.0 + 2.0 * total)
+
+
+def _solve(residual, p0: np.ndarray, lower: np.ndarray, n: int):
+    """least_squares in scaled variables; returns (p, cov of p, rms, inflation)."""
+    res = least_squares(residual, p0, jac='3-point', bounds=(lower, np.inf), method='trf',
+                        x_scale='jac', xtol=1e-12, ftol=1e-12, gtol=1e-12, max_nfev=2000)
+    r = res.fun
+    dof = n - p0.size
+    s2 = float(np.dot(r, r)) / max(dof, 1)
+    inflation = _inflation(r)
+    jac = res.jac
+    cov = np.linalg.pinv(jac.T @ jac) * s2 * inflation
+    return res.x, cov, math.sqrt(float(np.mean(r ** 2))), inflation
+
+
+def _result(model, names, scale, offset, p, cov_p, rms, inflation, n, given, force_of, data):
+    values = offset + scale * p
+    cov = cov_p * np.outer(scale, scale)
+    half = _t_quantile(n - len(names)) * np.sqrt(np.diag(cov))
+    ci = {name: (float(v - h), float(v + h)) for name, v, h in zip(names, values, half)}
+    out = Characterization(model=model, names=tuple(names), values=values, cov=cov, ci95=ci,
+                           residual_rms_n=rms, n_samples=n, variance_inflation=inflation,
+                           given=given, curves={})
+    out.force_of = force_of
+    t, x, f, phase, w = data
+    bias = out.value('force_offset_n')
+    out.curves = _curves(t, x, f - bias, force_of(values), phase, w)
+    return out
+
+
+def fit_kelvin_voigt(t_s: np.ndarray, position_m: np.ndarray, force_n: np.ndarray,
+                     phase: np.ndarray | None = None) -> Characterization:
+    """Fit ``F = k (x - x_c) + c x'`` (clamped at >= 0) and the force sensor's offset to the
+    measured record.
+    """
+    w = fit_window(phase, np.asarray(t_s).size)
+    t, x, f = (np.asarray(a, dtype=float)[w] for a in (t_s, position_m, force_n))
+    rate = np.gradient(x, t)
+    k0, xc0 = _ramp_line(x, f, f)
+    # scaled variables: contact point in um from its start value, k in k0, c in 10 ms k0,
+    # the offset in mN
+    scale = np.array([1e-6, k0, 0.01 * k0, 1e-3])
+    offset = np.array([xc0, 0.0, 0.0, 0.0])
+
+    def force_of(v):
+        return kelvin_voigt_force(x - v[0], rate, v[1], v[2])
+
+    def residual(p):
+        v = offset + scale * p
+        return force_of(v) + v[3] - f
+
+    lower = np.array([-np.inf, 0.0, -np.inf, -np.inf])
+    p, cov_p, rms, infl = _solve(residual, np.array([0.0, 1.0, 0.0, 0.0]), lower, t.size)
+    return _result('kelvin_voigt', ('contact_position_m', 'stiffness_n_per_m',
+                                    'damping_n_s_per_m', 'force_offset_n'), scale, offset, p,
+                   cov_p, rms, infl, t.size, {}, force_of, (t, x, f, phase, w))
+
+
+def fit_hertz_sls(t_s: np.ndarray, position_m: np.ndarray, force_n: np.ndarray,
+                  indenter_radius_m: float, poisson_ratio: float,
+                  phase: np.ndarray | None = None) -> Characterization:
+    """Fit a Hertz sphere on a standard linear solid (E0, E_inf, tau and the contact point)
+    and the force sensor's offset to the measured record, R and nu given.
+    """
+    w = fit_window(phase, np.asarray(t_s).size)
+    t, x, f = (np.asarray(a, dtype=float)[w] for a in (t_s, position_m, force_n))
+    a_coef = hertz_coefficient(indenter_radius_m, poisson_ratio)
+    slope, xc0 = _ramp_line(x, np.maximum(f, 0.0) ** (2.0 / 3.0), f)
+    e_eff = slope ** 1.5 / a_coef              # F^(2/3) = (A E)^(2/3) delta
+    # The moduli enter linearly: for each tau of a grid, solve them; start from the best.
+    delta0 = x - xc0
+    inside = delta0 > 0
+    psi = np.maximum(delta0, 0.0) ** 1.5
+    best = None
+    for tau in TAU_GRID_S:
+        q = _memory(t, psi, tau)
+        basis = a_coef * np.column_stack([psi, q])[inside]   # E_inf psi + (E0 - E_inf) q
+        coef, *_ = np.linalg.lstsq(basis, f[inside], rcond=None)
+        cost = float(np.sum((basis @ coef - f[inside]) ** 2))
+        e_inf, e0 = coef[0], coef[0] + coef[1]
+        if e0 > 0 and e_inf > 0 and (best is None or cost < best[0]):
+            best = (cost, e0, e_inf, tau)
+    if best is None:
+        best = (0.0, e_eff, e_eff, 1.0)
+    _, e0_0, einf_0, tau0 = best
+    # scaled variables: contact point in um from its start value, the moduli in the ramp's
+    # effective modulus, tau in its start value, the offset in mN
+    scale = np.array([1e-6, e_eff, e_eff, tau0, 1e-3])
+    offset = np.zeros(5)
+    offset[0] = xc0
+
+    def force_of(v):
+        return hertz_sls_force(t, x - v[0], v[1], v[2], v[3], a_coef)
+
+    def residual(p):
+        v = offset + scale * p
+        return force_of(v) + v[4] - f
+
+    p0 = np.array([0.0, e0_0 / e_eff, einf_0 / e_eff, 1.0, 0.0])
+    lower = np.array([-np.inf, 0.0, 0.0, 1e-3 / tau0, -np.inf])
+    p, cov_p, rms, infl = _solve(residual, p0, lower, t.size)
+    return _result('hertz_sls', ('contact_position_m', 'instantaneous_modulus_pa',
+                                 'relaxed_modulus_pa', 'relaxation_time_s', 'force_offset_n'),
+                   scale, offset, p, cov_p, rms, infl, t.size,
+                   {'indenter_radius_m': float(indenter_radius_m),
+                    'poisson_ratio': float(poisson_ratio)}, force_of, (t, x, f, phase, w))
+
+
+def _curves(t, x, f, model, phase, w) -> dict:
+    ph = np.asarray(phase, dtype=float)[w] if phase is not None else np.full(t.size, np.nan)
+    return {'t_s': t, 'position_m': x, 'force_n': f, 'model_force_n': model, 'phase': ph}
+
+
+def loop_energy(position_m: np.ndarray, force_n: np.ndarray, force_noise_n: float,
+                position_noise_m: float | None = None) -> tuple[float, float]:
+    """Area of the force-position loop ``sum (F_k + F_k+1)/2 (x_k+1 - x_k)`` (J) and its
+    standard deviation from the sensors' white noise (force ``force_noise_n``, position
+    ``position_noise_m``, default: from the position's second differences, robustly).
+    """
+    x = np.asarray(position_m, dtype=float)
+    f = np.asarray(force_n, dtype=float)
+    if x.size < 3:
+        return 0.0, 0.0
+    w = float(np.sum(0.5 * (f[1:] + f[:-1]) * np.diff(x)))
+    if position_noise_m is None:
+        d2 = np.diff(x, 2)
+        position_noise_m = 1.4826 * float(np.median(np.abs(d2 - np.median(d2)))) / math.sqrt(6)
+    gx = np.empty_like(x)                      # dW/dF_k
+    gx[1:-1] = 0.5 * (x[2:] - x[:-2])
+    gx[0], gx[-1] = 0.5 * (x[1] - x[0]), 0.5 * (x[-1] - x[-2])
+    gf = np.empty_like(f)                      # dW/dx_k
+    gf[1:-1] = 0.5 * (f[:-2] - f[2:])
+    gf[0], gf[-1] = -0.5 * (f[0] + f[1]), 0.5 * (f[-1] + f[-2])
+    var = force_noise_n ** 2 * float(np.dot(gx, gx)) + position_noise_m ** 2 * float(
+        np.dot(gf, gf))
+    return w, math.sqrt(var)
+
+
+def _contact_span(model_force: np.ndarray) -> slice:
+    inside = np.flatnonzero(model_force > 0.0)
+    if not inside.size:
+        return slice(0, 0)
+    return slice(max(int(inside[0]) - 1, 0), min(int(inside[-1]) + 2, model_force.size))
+
+
+def characterize(t_s: np.ndarray, position_m: np.ndarray, force_n: np.ndarray,
+                 phase: np.ndarray | None, model: str, indenter_radius_m: float | None = None,
+                 poisson_ratio: float | None = None) -> Characterization:
+    """Fit ``model`` (:data:`MODELS`) to a measured record and add the dissipated energy.
+
+    Parameters
+    ----------
+    t_s, position_m, force_n
+        Time (s), measured position (m), measured tared force (N) of every sample.
+    phase
+        The task's phase of every sample (``Phase`` values), or None (fit every sample).
+    model
+        ``kelvin_voigt`` or ``hertz_sls``.
+    indenter_radius_m, poisson_ratio
+        R (m) and nu, needed for ``hertz_sls``.
+    """
+    if model == 'kelvin_voigt':
+        out = fit_kelvin_voigt(t_s, position_m, force_n, phase)
+    elif model == 'hertz_sls':
+        if indenter_radius_m is None or poisson_ratio is None:
+            raise ValueError('hertz_sls needs the indenter radius and the Poisson ratio')
+        out = fit_hertz_sls(t_s, position_m, force_n, indenter_radius_m, poisson_ratio, phase)
+    else:
+        raise ValueError(f'no characterization for object model {model!r} (models: '
+                         f'{", ".join(MODELS)})')
+    c = out.curves
+    span = _contact_span(c['model_force_n'])
+    c['contact'] = span
+    x = c['position_m'][span]
+
+    def energy(values):
+        return loop_energy(x, out.force_of(values)[span], 0.0, 0.0)[0]
+
+    w = energy(out.values)
+    std = np.sqrt(np.diag(out.cov))
+    grad = np.zeros(out.values.size)
+    for i, step in enumerate(1e-3 * std):
+        if step > 0:
+            up, down = out.values.copy(), out.values.copy()
+            up[i] += step
+            down[i] -= step
+            grad[i] = (energy(up) - energy(down)) / (2 * step)
+    half = _t_quantile(out.n_samples - len(out.names)) * math.sqrt(
+        max(float(grad @ out.cov @ grad), 0.0))
+    out.energy = (w, (w - half, w + half))
+    out.sensor_loop_j = loop_energy(x, c['force_n'][span], 0.0, 0.0)[0]
+    return out
+
+
+def add_truth(out: Characterization, stage: Mapping, x_true_m: np.ndarray | None = None,
+              f_true_n: np.ndarray | None = None, window: np.ndarray | None = None) -> None:
+    """Set the truth of every parameter beside its fitted value (reporting only: after the
+    fit). ``stage``: the plant's parameters (``object_*``); the energy's truth is the loop of
+    the ground-truth position and force over the same samples, if given (``window``: the
+    fit window's indices in them).
+    """
+    for name in out.object_names:
+        key = TRUTH_KEYS[name]
+        if key in stage and stage[key] is not None:
+            out.truth[name] = float(stage[key])
+    if x_true_m is not None and f_true_n is not None and window is not None:
+        span = out.curves['contact']
+        idx = np.asarray(window)[span]
+        out.truth['dissipated_energy_j'] = loop_energy(np.asarray(x_true_m)[idx],
+                                                       np.asarray(f_true_n)[idx], 0.0, 0.0)[0]
+
+
+def characterize_series(series: Mapping[str, np.ndarray], stage: Mapping,
+                        truth: bool = True) -> Characterization:
+    """:func:`characterize` on a run's series (``simulate``'s columns, or a bag's): the fit
+    reads ``t_s``, ``x_meas_m``, ``f_meas_n``, ``phase``; the model, R and nu from
+    ``stage`` (the ``nanocube_sim`` parameters); then, if ``truth``, :func:`add_truth` from
+    ``stage`` and the ground-truth columns.
+    """
+    model = stage.get('object_model', 'kelvin_voigt')
+    phase = series.get('phase')
+    out = characterize(series['t_s'], series['x_meas_m'], series['f_meas_n'], phase, model,
+                       stage.get('object_indenter_radius_m'), stage.get('object_poisson_ratio'))
+    if truth:
+        window = fit_window(phase, np.asarray(series['t_s']).size)
+        add_truth(out, stage, series.get('x_true_m'), series.get('f_true_n'), window)
+    return out
+
+
+def plot_characterization(out: Characterization, path: str) -> str:
+    """``characterization.png`` (and ``.svg`` beside it): force against indentation with the
+    fit, and the creep of the hold with the fitted model's creep under the measured force.
+    Returns ``path``.
+    """
+    import matplotlib
+    matplotlib.use('Agg')
+    import matplotlib.pyplot as plt
+    c = out.curves
+    xc = out.value('contact_position_m')
+    span = c['contact']
+    delta = (c['position_m'] - xc)[span]
+    fig, (a1, a2) = plt.subplots(1, 2, figsize=(11, 4.2))
+    a1.plot(delta * 1e6, c['force_n'][span] * 1e3, '.', ms=1.5, color='0.6',
+            label='measured (sensor)', rasterized=True)
+    a1.plot(delta * 1e6, c['model_force_n'][span] * 1e3, 'C0', lw=1.2,
+            label='fitted model on the measured indentation')
+    a1.set(xlabel='indentation x − x_c (fitted) [µm]', ylabel='force [mN]',
+           title='force against indentation (loading, hold, unloading)')
+    a1.grid(alpha=0.3)
+    a1.legend(fontsize=8)
+    hold = np.flatnonzero(c['phase'] == float(Phase.HOLD))
+    if hold.size:
+        creep = _model_creep(out)
+        t0 = c['t_s'][hold[0]]
+        a2.plot(c['t_s'][hold] - t0, (c['position_m'][hold] - xc) * 1e6, color='0.5', lw=1.0,
+                label='measured indentation')
+        a2.plot(c['t_s'][hold] - t0, creep[hold] * 1e6, 'C3', lw=1.2,
+                label='fitted model under the measured force (50 ms mean)')
+        a2.legend(fontsize=8)
+    a2.set(xlabel='time in the hold [s]', ylabel='indentation [µm]',
+           title='creep in the hold (force held at F_d)')
+    a2.grid(alpha=0.3)
+    lines = [f'{out.model}: ' + ', '.join(
+        f'{n} {out.value(n):.4g} [{out.ci95[n][0]:.4g}, {out.ci95[n][1]:.4g}]'
+        for n in out.object_names if n != 'contact_position_m'),
+        f'contact at {xc * 1e6:.3f} µm; dissipated energy {out.energy[0]:.3g} J; residual RMS '
+        f'{out.residual_rms_n * 1e3:.3f} mN over {out.n_samples} samples (95 % intervals '
+        'from the fit covariance)']
+    fig.text(0.01, -0.02, '\n'.join(lines), ha='left', va='top', fontsize=7.5, color='0.25')
+    fig.tight_layout()
+    fig.savefig(path, dpi=130, bbox_inches='tight')
+    fig.savefig(os.path.splitext(path)[0] + '.svg', dpi=130, bbox_inches='tight')
+    plt.close(fig)
+    return path
+
+
+def _model_creep(out: Characterization, smooth: int = 51) -> np.ndarray:
+    """The fitted model's indentation (m) under the measured force (a centred moving mean of
+    ``smooth`` samples), from the start of the window: the model's recursion solved for the
+    indentation at each sample.
+    """
+    c = out.curves
+    t, f = c['t_s'], c['force_n']
+    fs = np.convolve(np.maximum(f, 0.0), np.ones(smooth) / smooth, mode='same')
+    d = np.zeros_like(fs)
+    if out.model == 'kelvin_voigt':
+        k, damp = out.value('stiffness_n_per_m'), out.value('damping_n_s_per_m')
+        for i in range(1, fs.size):
+            h = t[i] - t[i - 1]
+            d[i] = (fs[i] + damp / h * d[i - 1]) / (k + damp / h)
+        return d
+    e0, e_inf, tau = (out.value(n) for n in ('instantaneous_modulus_pa', 'relaxed_modulus_pa',
+                                             'relaxation_time_s'))
+    a_coef = hertz_coefficient(out.given['indenter_radius_m'], out.given['poisson_ratio'])
+    psi = q = 0.0
+    for i in range(1, fs.size):
+        h = t[i] - t[i - 1]
+        a = math.exp(-h / tau)
+        b = tau * (1.0 - a) / h
+        # F/A = E_inf psi' + (E0 - E_inf) (a q + b (psi' - psi))  ->  psi'
+        new = (fs[i] / a_coef - (e0 - e_inf) * (a * q - b * psi)) / (e_inf + (e0 - e_inf) * b)
+        new = max(new, 0.0)
+        q = a * q + b * (new - psi)
+        psi = new
+        d[i] = psi ** (2.0 / 3.0)
+    return d
