@@ -14,9 +14,10 @@ side of it, which pin the contact point (the model says 0 there).
 Models, simulated on the *measured* indentation history ``delta = x - x_c`` (the fit sees
 the force that the model would give for the indentation that was measured):
 
-* ``kelvin_voigt``: ``F = k delta + c delta'`` while positive, ``delta'`` the central
-  difference of the measured position; parameters ``contact_position_m``,
-  ``stiffness_n_per_m``, ``damping_n_s_per_m``.
+* ``kelvin_voigt``: ``F = k delta + c delta'`` while positive, ``delta'`` the backward
+  difference of the measured position (a central one reads the position after the
+  controller's answer to the sample's own force noise: that biases ``c`` to < 0);
+  parameters ``contact_position_m``, ``stiffness_n_per_m``, ``damping_n_s_per_m``.
 * ``hertz_sls``: a sphere on a standard linear solid by the Lee-Radok hereditary integral,
   ``F = A (E_inf psi + (E0 - E_inf) q)``, ``psi = max(delta, 0)^(3/2)``,
   ``A = 4 sqrt(R) / (3 (1 - nu^2))``, ``q`` the fading memory of ``d psi`` updated exactly
@@ -120,11 +121,19 @@ class Characterization:
     truth: dict = dataclasses.field(default_factory=dict)
     force_of: object = None          # the model's force (N) on the window for given values
     sensor_loop_j: float = float('nan')
+    force_resolution_n: float | None = None
 
     @property
     def object_names(self) -> tuple:
         """The object's parameters (``names`` but the sensor's offset)."""
-        return tuple(n for n in self.names if n != 'force_offset_n')
+        return tuple(n for n in self.names if n in UNITS)
+
+    def sensor_terms(self) -> dict:
+        """The force sensor's fitted terms (offset, quantization ripple): {name: {value,
+        ci95, unit}}.
+        """
+        return {n: {'value': self.value(n), 'ci95': list(self.ci95[n]), 'unit': 'N'}
+                for n in self.names if n not in UNITS}
 
     def value(self, name: str) -> float:
         """The fitted value of ``name`` (or the dissipated energy)."""
@@ -144,7 +153,6 @@ class Characterization:
             params[name] = entry
         std = np.sqrt(np.diag(self.cov))
         corr = self.cov / np.outer(std, std)
-        bias = self.names.index('force_offset_n')
         return {
             'model': self.model,
             'contact_point_m': self.value('contact_position_m'),
@@ -154,9 +162,8 @@ class Characterization:
                     'n_parameters': len(self.names),
                     'window_s': [float(self.curves['t_s'][0]), float(self.curves['t_s'][-1])],
                     'variance_inflation': self.variance_inflation,
-                    'force_offset_n': {'value': float(self.values[bias]),
-                                       'ci95': [float(x) for x in self.ci95['force_offset_n']],
-                                       'unit': 'N'},
+                    'force_sensor': {'resolution_n': self.force_resolution_n,
+                                     **self.sensor_terms()},
                     'sensor_loop_area_j': self.sensor_loop_j,
                     'correlation': {a: {b: float(corr[i, j]) for j, b in enumerate(self.names)}
                                     for i, a in enumerate(self.names)}},
@@ -282,18 +289,71 @@ def _solve(residual, p0: np.ndarray, lower: np.ndarray, n: int):
     return res.x, cov, math.sqrt(float(np.mean(r ** 2))), inflation
 
 
-def _result(model, names, scale, offset, p, cov_p, rms, inflation, n, given, force_of, data):
+def force_resolution(force_n: np.ndarray) -> float | None:
+    """The force sensor's resolution (N), read off the record: the step between its
+    readings, if they are quantized (every difference a multiple of one step), else None.
+    """
+    levels = np.unique(np.asarray(force_n, dtype=float))
+    if levels.size < 3 or levels.size > 0.5 * np.asarray(force_n).size:
+        return None
+    steps = np.diff(levels)
+    step = float(np.min(steps))
+    if step <= 0 or np.any(np.abs(steps / step - np.round(steps / step)) > 1e-6):
+        return None
+    return step
+
+
+#: Harmonics of the quantization ripple fitted (the m-th is damped by the noise as
+#: exp(-2 pi^2 m^2 sigma^2 / LSB^2): 0.05 and 1e-5 of LSB / pi for the Nano17's 0.38 LSB).
+RIPPLE_HARMONICS = 2
+
+
+def _fit(model, names, scale, offset, p0, lower, force_of, data, given) -> Characterization:
+    """Fit the object's ``names`` (``force_of(values)``: its force on the window) with the
+    force sensor's terms: its offset, and if the readings are quantized the ripple that
+    quantizing a signal with noise of the order of the step leaves on the mean reading,
+    ``sum_m a_m sin(2 pi m F / LSB) + b_m cos(2 pi m F / LSB)`` (up to 54 uN for the
+    Nano17; unmodelled it biases the contact point by ~1.5 standard errors).
+    """
+    t, x, f, phase, w = data
+    lsb = force_resolution(f)
+    sensor = ['force_offset_n']
+    if lsb is not None:
+        for m in range(1, RIPPLE_HARMONICS + 1):
+            sensor += [f'ripple_sin{m}_n', f'ripple_cos{m}_n']
+    n_obj = len(names)
+    names = tuple(names) + tuple(sensor)
+    scale = np.concatenate([scale, [1e-3] + [1e-4] * (len(sensor) - 1)])
+    offset = np.concatenate([offset, np.zeros(len(sensor))])
+    p0 = np.concatenate([p0, np.zeros(len(sensor))])
+    lower = np.concatenate([lower, np.full(len(sensor), -np.inf)])
+
+    def sensor_terms(v, fm):
+        out = np.full(fm.size, v[n_obj])
+        if lsb is not None:
+            for m in range(1, RIPPLE_HARMONICS + 1):
+                arg = 2.0 * math.pi * m / lsb * fm
+                out += v[n_obj + 2 * m - 1] * np.sin(arg) + v[n_obj + 2 * m] * np.cos(arg)
+        return out
+
+    def residual(p):
+        v = offset + scale * p
+        fm = force_of(v)
+        return fm + sensor_terms(v, fm) - f
+
+    p, cov_p, rms, inflation = _solve(residual, p0, lower, t.size)
     values = offset + scale * p
     cov = cov_p * np.outer(scale, scale)
+    n = t.size
     half = _t_quantile(n - len(names)) * np.sqrt(np.diag(cov))
     ci = {name: (float(v - h), float(v + h)) for name, v, h in zip(names, values, half)}
-    out = Characterization(model=model, names=tuple(names), values=values, cov=cov, ci95=ci,
+    out = Characterization(model=model, names=names, values=values, cov=cov, ci95=ci,
                            residual_rms_n=rms, n_samples=n, variance_inflation=inflation,
                            given=given, curves={})
     out.force_of = force_of
-    t, x, f, phase, w = data
-    bias = out.value('force_offset_n')
-    out.curves = _curves(t, x, f - bias, force_of(values), phase, w)
+    out.force_resolution_n = lsb
+    fm = force_of(values)
+    out.curves = _curves(t, x, f - sensor_terms(values, fm), fm, phase, w)
     return out
 
 
@@ -304,25 +364,21 @@ def fit_kelvin_voigt(t_s: np.ndarray, position_m: np.ndarray, force_n: np.ndarra
     """
     w = fit_window(phase, np.asarray(t_s).size)
     t, x, f = (np.asarray(a, dtype=float)[w] for a in (t_s, position_m, force_n))
-    rate = np.gradient(x, t)
+    # the backward difference: x_k - x_k-1 holds no force noise of sample k (the controller
+    # answers n_k with x_k+1), so the regressor is independent of the residual there
+    rate = np.diff(x, prepend=x[0]) / np.diff(t, prepend=t[0] - 1.0)
     k0, xc0 = _ramp_line(x, f, f)
-    # scaled variables: contact point in um from its start value, k in k0, c in 10 ms k0,
-    # the offset in mN
-    scale = np.array([1e-6, k0, 0.01 * k0, 1e-3])
-    offset = np.array([xc0, 0.0, 0.0, 0.0])
+    # scaled variables: contact point in um from its start value, k in k0, c in 10 ms k0
+    scale = np.array([1e-6, k0, 0.01 * k0])
+    offset = np.array([xc0, 0.0, 0.0])
 
     def force_of(v):
         return kelvin_voigt_force(x - v[0], rate, v[1], v[2])
 
-    def residual(p):
-        v = offset + scale * p
-        return force_of(v) + v[3] - f
-
-    lower = np.array([-np.inf, 0.0, -np.inf, -np.inf])
-    p, cov_p, rms, infl = _solve(residual, np.array([0.0, 1.0, 0.0, 0.0]), lower, t.size)
-    return _result('kelvin_voigt', ('contact_position_m', 'stiffness_n_per_m',
-                                    'damping_n_s_per_m', 'force_offset_n'), scale, offset, p,
-                   cov_p, rms, infl, t.size, {}, force_of, (t, x, f, phase, w))
+    return _fit('kelvin_voigt', ('contact_position_m', 'stiffness_n_per_m',
+                                 'damping_n_s_per_m'), scale, offset,
+                np.array([0.0, 1.0, 0.0]), np.array([-np.inf, 0.0, -np.inf]), force_of,
+                (t, x, f, phase, w), {})
 
 
 def fit_hertz_sls(t_s: np.ndarray, position_m: np.ndarray, force_n: np.ndarray,
@@ -353,26 +409,19 @@ def fit_hertz_sls(t_s: np.ndarray, position_m: np.ndarray, force_n: np.ndarray,
         best = (0.0, e_eff, e_eff, 1.0)
     _, e0_0, einf_0, tau0 = best
     # scaled variables: contact point in um from its start value, the moduli in the ramp's
-    # effective modulus, tau in its start value, the offset in mN
-    scale = np.array([1e-6, e_eff, e_eff, tau0, 1e-3])
-    offset = np.zeros(5)
-    offset[0] = xc0
+    # effective modulus, tau in its start value
+    scale = np.array([1e-6, e_eff, e_eff, tau0])
+    offset = np.array([xc0, 0.0, 0.0, 0.0])
 
     def force_of(v):
         return hertz_sls_force(t, x - v[0], v[1], v[2], v[3], a_coef)
 
-    def residual(p):
-        v = offset + scale * p
-        return force_of(v) + v[4] - f
-
-    p0 = np.array([0.0, e0_0 / e_eff, einf_0 / e_eff, 1.0, 0.0])
-    lower = np.array([-np.inf, 0.0, 0.0, 1e-3 / tau0, -np.inf])
-    p, cov_p, rms, infl = _solve(residual, p0, lower, t.size)
-    return _result('hertz_sls', ('contact_position_m', 'instantaneous_modulus_pa',
-                                 'relaxed_modulus_pa', 'relaxation_time_s', 'force_offset_n'),
-                   scale, offset, p, cov_p, rms, infl, t.size,
-                   {'indenter_radius_m': float(indenter_radius_m),
-                    'poisson_ratio': float(poisson_ratio)}, force_of, (t, x, f, phase, w))
+    return _fit('hertz_sls', ('contact_position_m', 'instantaneous_modulus_pa',
+                              'relaxed_modulus_pa', 'relaxation_time_s'), scale, offset,
+                np.array([0.0, e0_0 / e_eff, einf_0 / e_eff, 1.0]),
+                np.array([-np.inf, 0.0, 0.0, 1e-3 / tau0]), force_of, (t, x, f, phase, w),
+                {'indenter_radius_m': float(indenter_radius_m),
+                 'poisson_ratio': float(poisson_ratio)})
 
 
 def _curves(t, x, f, model, phase, w) -> dict:

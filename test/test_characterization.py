@@ -61,7 +61,10 @@ def _history():
     return np.concatenate(ts), np.concatenate(ds), np.concatenate(ps)
 
 
-def _synthetic(model: str, seed: int):
+def _synthetic(model: str, seed: int, quantized: bool = False):
+    """A record of known parameters: the model's force on the history, the Nano17's noise,
+    and if ``quantized`` its 1/320 N steps on a 21 mN bias that a tare removed.
+    """
     rng = np.random.default_rng(seed)
     t, delta, phase = _history()
     if model == 'hertz_sls':
@@ -72,14 +75,19 @@ def _synthetic(model: str, seed: int):
     else:
         p = SPRING
         delta = delta * 0.4                           # 30 um at the peak: 150 mN
-        f = kelvin_voigt_force(delta, np.gradient(delta, t), p['stiffness_n_per_m'],
-                               p['damping_n_s_per_m'])
+        rate = np.diff(delta, prepend=delta[0]) / DT
+        f = kelvin_voigt_force(delta, rate, p['stiffness_n_per_m'], p['damping_n_s_per_m'])
     x = p['contact_position_m'] + delta + 2e-9 * rng.standard_normal(t.size)
-    return t, x, f + NOISE_N * rng.standard_normal(t.size), phase, p
+    meas = f + NOISE_N * rng.standard_normal(t.size)
+    if quantized:
+        lsb, bias = 1.0 / 320.0, 0.021
+        meas = np.round((meas + bias) / lsb) * lsb - bias
+    return t, x, meas, phase, p
 
 
+@pytest.mark.parametrize('quantized', [False, True])
 @pytest.mark.parametrize('model', ['hertz_sls', 'kelvin_voigt'])
-def test_the_fit_recovers_known_parameters_and_its_intervals_cover_them(model):
+def test_the_fit_recovers_known_parameters_and_its_intervals_cover_them(model, quantized):
     # 20 synthetic records of known parameters and white noise (the sensor's). Each 95 %
     # interval covers the truth with probability 0.95 if it is calibrated: over 20 fits,
     # at most 3 misses per parameter is the one-sided 98 % binomial bound (P(X >= 4) = 1.6 %
@@ -88,13 +96,16 @@ def test_the_fit_recovers_known_parameters_and_its_intervals_cover_them(model):
     misses: dict[str, int] = {}
     errors: dict[str, list] = {}
     for seed in range(n):
-        t, x, f, phase, truth = _synthetic(model, seed)
+        t, x, f, phase, truth = _synthetic(model, seed, quantized)
         out = characterize(t, x, f, phase, model, R_M, NU)
+        assert (out.force_resolution_n is not None) == quantized
         for name, value in truth.items():
             lo, hi = out.ci95[name]
             misses[name] = misses.get(name, 0) + (not lo <= value <= hi)
             errors.setdefault(name, []).append(out.value(name) - value)
-        assert out.residual_rms_n == pytest.approx(NOISE_N, rel=0.05)
+        # the noise and, quantized, the step's: sqrt(sigma^2 + LSB^2 / 12) for sigma ~ LSB
+        noise = math.hypot(NOISE_N, (1 / 320) / math.sqrt(12)) if quantized else NOISE_N
+        assert out.residual_rms_n == pytest.approx(noise, rel=0.05)
     assert stats.binom.sf(3, n, 0.05) < 0.02
     assert all(m <= 3 for m in misses.values()), misses
     # the fitted values scatter about the truth: the mean error is within 3 standard errors
