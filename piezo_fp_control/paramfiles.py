@@ -64,7 +64,7 @@ _EXTRA: dict[str, tuple[str, ...]] = {
     'cell_task': ('autostart', 'cycles', 'tare_service', 'control_rate_hz', 'member_timeout_s'),
     'pi_identify': ('output_file', 'v_home_v', 'hold_period_s'),
     'run_monitor': ('output_dir', 'f_p2f_n', 'desired_force_n', 'control_rate_hz',
-                    'timeout_s', 'parameters_file'),
+                    'timeout_s', 'parameters_file', 'characterization_linger_s'),
     'stage_recorder': ('bag_path', 'storage', 'flush_period_s', 'record_parameters_of',
                        'control_rate_hz', 'parameters_timeout_s'),
 }

@@ -17,8 +17,8 @@ from piezo_fp_control.simulation import run_experiment
 PAPER_POSITION_M, PAPER_FORCE_N, PAPER_OVERSHOOT_PCT = 0.59e-6, 4.48e-3, 7.9
 
 
-def run_script(out, *extra, timeout=600):
-    env = ros_env()
+def run_script(out, *extra, timeout=600, env=None):
+    env = dict(env or ros_env())
     env['PIEZO_SKIP_SETUP'] = '1'                 # run_tests.sh installed the package
     proc = subprocess.run(['bash', os.path.join(ROOT, 'scripts', 'run_experiment.sh'),
                            '--out', str(out), *extra], env=env, capture_output=True,
@@ -26,11 +26,42 @@ def run_script(out, *extra, timeout=600):
     return proc
 
 
+#: A lab's own node: subscribes to the latched characterization and writes what it got.
+LISTENER = """
+import sys, rclpy
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+from std_msgs.msg import String
+rclpy.init()
+node = rclpy.create_node('lab_listener')
+got = []
+qos = QoSProfile(depth=1, durability=DurabilityPolicy.TRANSIENT_LOCAL,
+                 reliability=ReliabilityPolicy.RELIABLE)
+node.create_subscription(String, 'characterization', lambda m: got.append(m.data), qos)
+print('listening', flush=True)
+while rclpy.ok() and not got:
+    rclpy.spin_once(node, timeout_sec=0.5)
+open(sys.argv[1], 'w').write(got[0] if got else '')
+node.destroy_node()
+rclpy.try_shutdown()
+"""
+
+
 @pytest.fixture(scope='module')
 def lockstep_run(tmp_path_factory):
+    import sys
     out = tmp_path_factory.mktemp('lockstep')
-    proc = run_script(out)
-    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    env = ros_env()
+    listener = subprocess.Popen([sys.executable, '-c', LISTENER, str(out / 'heard.json')],
+                                env=env, stdout=subprocess.PIPE, text=True)
+    try:
+        assert listener.stdout.readline().strip() == 'listening'
+        proc = run_script(out, env=env)
+        assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+        listener.wait(timeout=30)
+    finally:
+        if listener.poll() is None:
+            listener.kill()
+            listener.wait()
     return out, proc
 
 
@@ -124,6 +155,18 @@ def test_the_run_is_recorded_whole_and_reported(lockstep_run):
     for key in ('position_error_max_m', 'force_error_max_n', 'contact_overshoot_pct',
                 'mode_switches', 'reference_jump_max_m', 'voltage_step_at_switch_max_v'):
         assert from_bag[key] == run[key], key
-    for fig in ('position', 'force', 'errors', 'hysteresis'):
+    for fig in ('position', 'force', 'errors', 'hysteresis', 'characterization'):
         for ext in ('png', 'svg'):
             assert (out / 'report' / f'{fig}.{ext}').stat().st_size > 1000
+
+
+def test_the_characterization_is_published_and_equals_the_bags(lockstep_run):
+    out, _ = lockstep_run
+    monitor = json.loads((out / 'characterization.json').read_text())
+    heard = json.loads((out / 'heard.json').read_text())     # a lab's node, over DDS
+    from_bag = json.loads((out / 'report' / 'characterization.json').read_text())
+    assert heard == monitor
+    assert from_bag['parameters'] == monitor['parameters']
+    assert monitor['model'] == 'kelvin_voigt'
+    k = monitor['parameters']['stiffness_n_per_m']
+    assert k['ci95'][0] <= k['truth'] <= k['ci95'][1]

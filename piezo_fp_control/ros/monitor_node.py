@@ -2,7 +2,12 @@
 
 Subscribes to every per-sample stream of the loop, waits until the sequencer's ``phase`` says
 ``done`` and every stream has reached that sample, then writes ``summary.json`` (the keys of
-``simulate``, computed by the same core code) and ``series.npz`` into ``output_dir`` and exits.
+``simulate``, computed by the same core code) and ``series.npz`` into ``output_dir``, fits the
+object to the measured record (``characterization.json`` and ``.png`` there, as ``simulate``
+writes them), publishes that document on ``characterization`` (std_msgs/String, the JSON
+text; latched: reliable, transient local, depth 1, so a lab's node that subscribes with the
+same durability gets it whenever it joins while the monitor runs), keeps it there for
+``characterization_linger_s`` and exits.
 """
 
 from __future__ import annotations
@@ -17,14 +22,14 @@ import numpy as np
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import JointState
-from std_msgs.msg import Header
+from std_msgs.msg import Header, String
 
 from ..config import load_params_files
 from ..errors import ConfigError
 from ..metrics import assemble_series, compute_summary
 from ..provenance import provenance
 from ..supervisor import Phase
-from .common import declare_extra, run_nodes, SAMPLE_QOS
+from .common import declare_extra, LATCHED_QOS, run_nodes, SAMPLE_QOS
 from .messages import from_stamp, stamp_ns
 
 __all__ = ['RunMonitor', 'main']
@@ -56,6 +61,11 @@ class RunMonitor(Node):
         self.params_file = declare_extra(self, 'parameters_file', '', "the run's parameters "
                                          'for the provenance ("": output_dir/bag/params.yaml, '
                                          "the recorder's, if it is there)")
+        self.linger_s = declare_extra(self, 'characterization_linger_s', 1.0, 'how long the '
+                                      'characterization stays published (latched) after '
+                                      'the run, before the monitor exits [s]', 0.0, 3600.0)
+        self.char_pub = self.create_publisher(String, 'characterization', LATCHED_QOS)
+        self.linger_until = None
         self.data = {k: {} for k in ('truth', 'pos', 'force', 'state', 'effort', 'volt')}
         self.events: list[tuple[float, str]] = []
         self.t_done = None
@@ -141,6 +151,9 @@ class RunMonitor(Node):
 
     def check(self) -> None:
         """Finish once every stream has reached the DONE sample."""
+        if self.linger_until is not None:
+            self.done = time.monotonic() >= self.linger_until
+            return
         if time.monotonic() - self.t0 > self.timeout_s:
             self.get_logger().error('timed out before the cycle was done')
             self.exit_code, self.done = 1, True
@@ -154,7 +167,7 @@ class RunMonitor(Node):
                 return
             self.get_logger().warning('some streams never reached the done sample')
         self.write()
-        self.done = True
+        self.linger_until = time.monotonic() + self.linger_s
 
     def series(self) -> dict:
         """The run as the columns of ``simulate``'s series, up to the DONE sample."""
@@ -181,6 +194,30 @@ class RunMonitor(Node):
         with open(os.path.join(self.out, 'summary.json'), 'w', encoding='utf-8') as handle:
             json.dump(summary, handle, indent=2)
         self.get_logger().info(f'wrote {self.out}/summary.json ({series["t_s"].size} samples)')
+        self.publish_characterization(series)
+
+    def publish_characterization(self, series: dict) -> None:
+        """Fit the object to the run's measured record, write characterization.json/png and
+        publish the document (latched) on ``characterization``.
+        """
+        from ..report import _stage_params
+        from ..simulate_main import write_characterization
+        stage = _stage_params(self._run_parameters())
+        path = os.path.join(self.out, 'characterization.json')
+        if stage is None:
+            doc = {'error': "no run parameters (the recorder's params.yaml): the object model "
+                            'to fit is unknown'}
+            with open(path, 'w', encoding='utf-8') as handle:
+                json.dump(doc, handle, indent=2)
+        else:
+            try:
+                self.get_logger().info(write_characterization(self.out, series, stage))
+            except Exception as exc:          # the run's figures are written: report it
+                self.get_logger().error(f'characterization failed: {exc}')
+                with open(path, 'w', encoding='utf-8') as handle:
+                    json.dump({'error': str(exc)}, handle, indent=2)
+        with open(path, encoding='utf-8') as handle:
+            self.char_pub.publish(String(data=handle.read()))
 
 
     def _run_parameters(self) -> dict | None:
