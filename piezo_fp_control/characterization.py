@@ -242,6 +242,10 @@ def _ramp_line(x: np.ndarray, y: np.ndarray, f: np.ndarray) -> tuple[float, floa
     """(slope, x-intercept) of ``y`` against ``x`` over the rising samples where the force is
     between 20 % and 80 % of its peak (up to the peak): the starting contact point.
     """
+    noise = float(np.std(np.diff(f))) / math.sqrt(2.0)     # a sample's noise (and steps)
+    if np.count_nonzero(f > 10.0 * max(noise, 1e-12)) < 20:
+        raise ValueError('the record holds no loading ramp (no force above 10 times its '
+                         'noise): no contact')
     peak = int(np.argmax(f))
     fmax = f[peak]
     sel = np.flatnonzero((f[:peak + 1] > 0.2 * fmax) & (f[:peak + 1] < 0.8 * fmax))
@@ -276,9 +280,9 @@ def _inflation(r: np.ndarray) -> float:
     return max(1.0, 1.0 + 2.0 * total)
 
 
-def _solve(residual, p0: np.ndarray, lower: np.ndarray, n: int):
+def _solve(residual, p0: np.ndarray, lower: np.ndarray, n: int, jac='3-point'):
     """least_squares in scaled variables; returns (p, cov of p, rms, inflation)."""
-    res = least_squares(residual, p0, jac='3-point', bounds=(lower, np.inf), method='trf',
+    res = least_squares(residual, p0, jac=jac, bounds=(lower, np.inf), method='trf',
                         x_scale='jac', xtol=1e-12, ftol=1e-12, gtol=1e-12, max_nfev=2000)
     r = res.fun
     dof = n - p0.size
@@ -341,7 +345,28 @@ def _fit(model, names, scale, offset, p0, lower, force_of, data, given) -> Chara
         fm = force_of(v)
         return fm + sensor_terms(v, fm) - f
 
-    p, cov_p, rms, inflation = _solve(residual, p0, lower, t.size)
+    def jacobian(p):
+        """Central differences for the object's parameters; the sensor's terms, linear,
+        analytic.
+        """
+        v = offset + scale * p
+        fm = force_of(v)
+        out = np.empty((f.size, p.size))
+        for i in range(n_obj):
+            h = 1e-6 * max(1.0, abs(p[i]))
+            up, down = p.copy(), p.copy()
+            up[i] += h
+            down[i] -= h
+            out[:, i] = (residual(up) - residual(down)) / (2.0 * h)
+        out[:, n_obj] = scale[n_obj]
+        if lsb is not None:
+            for m in range(1, RIPPLE_HARMONICS + 1):
+                arg = 2.0 * math.pi * m / lsb * fm
+                out[:, n_obj + 2 * m - 1] = scale[n_obj + 2 * m - 1] * np.sin(arg)
+                out[:, n_obj + 2 * m] = scale[n_obj + 2 * m] * np.cos(arg)
+        return out
+
+    p, cov_p, rms, inflation = _solve(residual, p0, lower, t.size, jacobian)
     values = offset + scale * p
     cov = cov_p * np.outer(scale, scale)
     n = t.size
@@ -545,10 +570,10 @@ def characterize_series(series: Mapping[str, np.ndarray], stage: Mapping,
     return out
 
 
-def plot_characterization(out: Characterization, path: str) -> str:
-    """``characterization.png`` (and ``.svg`` beside it): force against indentation with the
-    fit, and the creep of the hold with the fitted model's creep under the measured force.
-    Returns ``path``.
+def plot_characterization(out: Characterization, path: str, svg: bool = False) -> str:
+    """``characterization.png`` (and, if ``svg``, ``.svg`` beside it): force against
+    indentation with the fit, and the creep of the hold with the fitted model's creep under
+    the measured force. Returns ``path``.
     """
     import matplotlib
     matplotlib.use('Agg')
@@ -587,7 +612,8 @@ def plot_characterization(out: Characterization, path: str) -> str:
     fig.text(0.01, -0.02, '\n'.join(lines), ha='left', va='top', fontsize=7.5, color='0.25')
     fig.tight_layout()
     fig.savefig(path, dpi=130, bbox_inches='tight')
-    fig.savefig(os.path.splitext(path)[0] + '.svg', dpi=130, bbox_inches='tight')
+    if svg:
+        fig.savefig(os.path.splitext(path)[0] + '.svg', dpi=130, bbox_inches='tight')
     plt.close(fig)
     return path
 

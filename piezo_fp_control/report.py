@@ -434,7 +434,7 @@ def main(argv: list[str] | None = None) -> int:
                          'object model to fit)')
         else:
             from .simulate_main import write_characterization
-            notes.append(write_characterization(args.out, series, stage))
+            notes.append(write_characterization(args.out, series, stage, svg=True))
             png = os.path.join(args.out, 'characterization.png')
             if os.path.exists(png):
                 paths.append(png)

@@ -207,11 +207,13 @@ def main(argv: list[str] | None = None) -> int:
         return 130
 
 
-def write_characterization(out: str, series: dict, stage: dict, truth: bool = True) -> str:
+def write_characterization(out: str, series: dict, stage: dict, truth: bool = True,
+                           svg: bool = False) -> str:
     """Fit the object to the run's measured record (:func:`.characterize_series`) and write
-    ``characterization.json`` and ``characterization.png`` into ``out``; returns a line
-    that says what was fitted. A record that cannot be fitted (no contact: an aborted
-    approach) gets a ``characterization.json`` with its ``error`` and no figure.
+    ``characterization.json`` and ``characterization.png`` (``svg``: and ``.svg``) into
+    ``out``; returns a line that says what was fitted. A record that cannot be fitted (no
+    contact: an aborted approach) gets a ``characterization.json`` with its ``error`` and no
+    figure.
     """
     from .characterization import characterize_series, plot_characterization
     path = os.path.join(out, 'characterization.json')
@@ -225,7 +227,7 @@ def write_characterization(out: str, series: dict, stage: dict, truth: bool = Tr
     doc = result.to_json()
     with open(path, 'w', encoding='utf-8') as handle:
         json.dump(_clean(doc), handle, indent=2)
-    plot_characterization(result, os.path.join(out, 'characterization.png'))
+    plot_characterization(result, os.path.join(out, 'characterization.png'), svg=svg)
     return 'characterization (' + result.model + '): ' + ', '.join(
         f'{name} {entry["value"]:.4g} [{entry["ci95"][0]:.4g}, {entry["ci95"][1]:.4g}]'
         + (f' (truth {entry["truth"]:.4g})' if 'truth' in entry else '')

@@ -129,6 +129,20 @@ def test_the_fit_reads_measured_signals_only(tmp_path):
     assert b.truth['instantaneous_modulus_pa'] == 1.0       # reported, never used
 
 
+def test_a_record_without_contact_gets_a_reason_not_a_fit(tmp_path):
+    from piezo_fp_control.simulate_main import write_characterization
+    t, x, f, phase, _ = _synthetic('kelvin_voigt', 0)
+    lsb = 1 / 320                                                       # never touched
+    free = np.round(np.random.default_rng(0).standard_normal(t.size) * NOISE_N / lsb) * lsb
+    series = {'t_s': t, 'x_meas_m': x, 'f_meas_n': free, 'phase': phase}
+    with pytest.raises(ValueError, match='loading ramp'):
+        characterize(t, x, free, phase, 'kelvin_voigt')
+    line = write_characterization(str(tmp_path), series, {'object_model': 'kelvin_voigt'})
+    assert line.startswith('characterization: not fitted')
+    doc = json.loads((tmp_path / 'characterization.json').read_text())
+    assert 'loading ramp' in doc['error'] and not (tmp_path / 'characterization.png').exists()
+
+
 # -- every preset, a whole simulated cycle -------------------------------------------------
 @pytest.fixture(scope='module')
 def weights_file(identified, tmp_path_factory):
