@@ -584,7 +584,7 @@ def plot_characterization(out: Characterization, path: str, svg: bool = False) -
     delta = (c['position_m'] - xc)[span]
     fig, (a1, a2) = plt.subplots(1, 2, figsize=(11, 4.2))
     a1.plot(delta * 1e6, c['force_n'][span] * 1e3, '.', ms=1.5, color='0.6',
-            label='measured (sensor)', rasterized=True)
+            label='measured (sensor, less its fitted offset and ripple)', rasterized=True)
     a1.plot(delta * 1e6, c['model_force_n'][span] * 1e3, 'C0', lw=1.2,
             label='fitted model on the measured indentation')
     a1.set(xlabel='indentation x − x_c (fitted) [µm]', ylabel='force [mN]',
