@@ -217,12 +217,19 @@ def main(argv: list[str] | None = None) -> int:
                   + '; '.join(failures), file=sys.stderr)
             return 3
         return 0
-    except (ConfigError, IdentificationError, OSError) as exc:
-        print(f'simulate: error: {exc}', file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
+    except (ConfigError, IdentificationError, OSError, KeyboardInterrupt) as exc:
+        return _failed(exc)
+
+
+def _failed(exc: BaseException) -> int:
+    """The exit status of a run that ended on ``exc`` (bad input 2, interrupted 130), said
+    in one line.
+    """
+    if isinstance(exc, KeyboardInterrupt):
         print('simulate: interrupted', file=sys.stderr)
         return 130
+    print(f'simulate: error: {exc}', file=sys.stderr)
+    return 2
 
 
 def _sweep(args, show: bool, say) -> int:
@@ -270,12 +277,8 @@ def _sweep(args, show: bool, say) -> int:
                   'figures (sweep_runs.csv: within_bars)', file=sys.stderr)
             return 3
         return 0
-    except (ConfigError, IdentificationError, OSError) as exc:
-        print(f'simulate: error: {exc}', file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print('simulate: interrupted', file=sys.stderr)
-        return 130
+    except (ConfigError, IdentificationError, OSError, KeyboardInterrupt) as exc:
+        return _failed(exc)
     finally:
         if bar is not None:
             bar.close()
