@@ -1,6 +1,6 @@
 """The fault matrix (scripts/fault_matrix.py): the figures of a row from recorded arrays, the
-bars, the in-process rows' merge, and two DDS rows end to end (structure and finite figures;
-whether today's code meets the bars is what the matrix reports, not what this test asserts).
+bars, the in-process rows' merge, two DDS rows end to end (structure and finite figures), and
+the lockstep rows of a dead, restarted or frozen node held to the issue's bars (``CI_ROWS``).
 """
 
 from __future__ import annotations
@@ -251,3 +251,34 @@ def test_a_step_the_stage_reports_beyond_the_slew_limit_misses_the_bar():
     assert fm.judge(dict(row, stage_max_step_v=0.15), 'abort', True, 0.165, 1.0) == []
     why = fm.judge(dict(row, stage_max_step_v=0.3), 'abort', True, 0.165, 1.0)
     assert len(why) == 1 and 'the stage applied a step of 0.3 V' in why[0]
+
+
+#: DDS rows that CI runs whole and holds to the issue's bars: the processes that die, restart
+#: and freeze, in lockstep (deterministic on any host: the stage waits for each command for
+#: its command timeout of wall time, then trips; the real-time rows need a quiet host, see
+#: LINKED_RATE_HZ, and run in scripts/fault_matrix.sh)
+CI_ROWS = ('kill_compensator_in_hold_and_restart', 'kill_stage_in_hold_and_restart',
+           'freeze_controller_2s')
+
+
+@pytest.fixture(scope='module')
+def lockstep_rows(tmp_path_factory):
+    out = tmp_path_factory.mktemp('faults_lockstep')
+    domain = int(ros_env()['ROS_DOMAIN_ID'])
+    domains = os.environ.get('FAULT_MATRIX_TEST_DOMAINS', f'{domain}-{domain}')
+    proc = _script('--out', str(out), '--only', ','.join(CI_ROWS), '--domains', domains,
+                   '--clock', 'lockstep', timeout=600)
+    assert proc.returncode in (0, 3), proc.stdout[-3000:] + proc.stderr[-3000:]
+    every = json.loads((out / 'faults.json').read_text())
+    return {r['fault']: r for r in every if r.get('clock') != 'in-process'}, proc
+
+
+@pytest.mark.parametrize('fault', CI_ROWS)
+def test_a_dead_frozen_or_restarted_node_meets_the_bars(lockstep_rows, fault):
+    rows, proc = lockstep_rows
+    row = rows[fault]
+    assert row['clock'] == 'lockstep', row.get('note')
+    assert row['bars_ok'], (row['why'], row.get('note'), proc.stdout[-2000:])
+    assert row['outcome'].startswith('aborted: ')
+    assert row['stage_max_step_v'] is None or \
+        row['stage_max_step_v'] <= row['slew_limit_v_per_sample'] * (1 + 1e-9)
