@@ -944,7 +944,19 @@ def _run_dds_row(spec: FaultSpec, ctx: Context, clock: str, attempt: int, rt: in
             watch_until = (up or end) + WATCH_S
         elif spec.action == 'freeze':
             watch_until = t_back + WATCH_S
-        while (obs.outcome is None or time.monotonic() < watch_until) and \
+        surface = row.get('object_position_m')
+        safe_x = None if surface is None else surface - SAFE_GAP_M
+
+        def tip_safe() -> bool:
+            # the newest true sample: no force, and behind the surface (what safe_since asks)
+            if not obs.truth_f:
+                return False
+            return obs.truth_f[-1] == 0.0 and (safe_x is None or obs.truth_x[-1] <= safe_x)
+
+        # the row ends at the outcome, once the tip is safe (an outcome can come before the
+        # retraction is over: a lost member is named at its timeout, the ramp goes on), or at
+        # the row's timeout
+        while (obs.outcome is None or time.monotonic() < watch_until or not tip_safe()) and \
                 time.monotonic() < end:
             time.sleep(0.02)
         if obs.outcome is None:
