@@ -273,10 +273,11 @@ class CellTask:
         """
         if self.phase in (Phase.IDLE, Phase.DONE):
             self.on_member_lost(t, reason, position_m)
-        elif self.phase is Phase.ABORT:          # re-planned on the restarted stage's time
-            self._abort(t, position_m, self._reason or f'lost a loop member: {reason}')
-        else:
-            self._abort(t, position_m, f'lost a loop member: {reason}')
+            return
+        why = f'lost a loop member: {reason}'
+        if self.phase is Phase.ABORT:            # re-planned on the restarted stage's time,
+            why = self._reason or why            # for the reason it was aborting already
+        self._abort(t, position_m, why)
 
     def _plan_retraction(self) -> None:
         """The F2P switch of an unloading anchors this retraction (issued with the hold in a

@@ -948,10 +948,9 @@ def _run_dds_row(spec: FaultSpec, ctx: Context, clock: str, attempt: int, rt: in
         safe_x = None if surface is None else surface - SAFE_GAP_M
 
         def tip_safe() -> bool:
-            # the newest true sample: no force, and behind the surface (what safe_since asks)
-            if not obs.truth_f:
-                return False
-            return obs.truth_f[-1] == 0.0 and (safe_x is None or obs.truth_x[-1] <= safe_x)
+            # the newest true sample is safe, by the definition the row is judged on
+            return safe_since(obs.truth_t[-1:], obs.truth_f[-1:], obs.truth_x[-1:],
+                              safe_x) is not None
 
         # the row ends at the outcome, once the tip is safe (an outcome can come before the
         # retraction is over: a lost member is named at its timeout, the ramp goes on), or at

@@ -73,6 +73,11 @@ SEQUENCER_OUTCOME_WAIT_S = 1.0
 SEQUENCER_GRACE_LOCKSTEP_S = 2.0
 
 
+def _stamp_of(ns: int) -> Time:
+    """The stamp of a time in integer nanoseconds."""
+    return Time(sec=ns // 1_000_000_000, nanosec=ns % 1_000_000_000)
+
+
 class FpController(Node):
     """The controller node (see the module docstring)."""
 
@@ -278,7 +283,7 @@ class FpController(Node):
     def _replay_waiting(self) -> None:
         """Step the samples that waited for the compensator's latched messages."""
         for ns in sorted(set(self._pos) & set(self._force)):
-            self._try_step(ns, Time(sec=ns // 1_000_000_000, nanosec=ns % 1_000_000_000))
+            self._try_step(ns, _stamp_of(ns))
 
     def _drop(self, what: str, value: float) -> None:
         self.counts['dropped_non_finite'] += 1
@@ -349,9 +354,7 @@ class FpController(Node):
         elif time.monotonic() < self._sequencer_outcome_wall:
             return
         self._sequencer_outcome = None
-        stamp = Time(sec=0, nanosec=0) if self._last_ns is None else Time(
-            sec=self._last_ns // 1_000_000_000, nanosec=self._last_ns % 1_000_000_000)
-        self.pub_outcome.publish(Header(stamp=stamp, frame_id=text))
+        self.pub_outcome.publish(Header(stamp=_stamp_of(self._last_ns or 0), frame_id=text))
         self.get_logger().error(f'cycle: {text}')
 
     def on_phase(self, msg: Header) -> None:

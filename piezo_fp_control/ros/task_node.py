@@ -122,7 +122,7 @@ class CellTaskNode(Node):
         if len(values) != len(STATE_NAMES):
             return
         t = sample_time(msg.header.stamp, self.dt)
-        if self._last_t is not None and t < self._last_t - STAGE_RESTART_S and \
+        if t < self._last_t - STAGE_RESTART_S and \
                 self.task.phase not in (Phase.IDLE, Phase.DONE):
             # the stage's time went back: it restarted (in lockstep it closes its loop again
             # at once, so its loop status never says 'arming')
@@ -239,16 +239,13 @@ class CellTaskNode(Node):
             self.get_logger().error(f'the stage refused the run: {reason}')
 
     def _stage_restarted(self, why: str) -> None:
-        """The stage restarted during a cycle: the cycle aborts with a retraction (its
-        outcome, naming the restart, follows when the retraction is done).
+        """The stage restarted during a cycle (called only then): the cycle aborts with a
+        retraction (its outcome, naming the restart, follows when the retraction is done).
         """
         self.task.on_stage_restart(self._last_t, why,
                                    self._x_ref if self._x_ref is not None else 0.0)
         self.cycles = self.started
         self.get_logger().error(f'cycle {self.started}: {why}: aborting')
-        if self.task.phase is Phase.DONE:
-            self.pub_outcome.publish(Header(stamp=to_stamp(self._last_t),
-                                            frame_id=self.task.outcome or ''))
         self._publish_changes(self._last_t)
 
     def _tare(self) -> None:
