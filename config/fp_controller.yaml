@@ -36,7 +36,15 @@ fp_controller:
     stage_mass_kg: 0.081
     stage_damping_n_s_per_m: 25.5
     stage_stiffness_n_per_m: 2.0e+5
-    # Objects the force law must be stable on (closed-loop check): the default specimen
-    # (5000 N/m) 5 times softer to 10 times stiffer.
-    object_stiffness_min_n_per_m: 1000.0
+    # Objects the force law must be stable on (closed-loop check): from the softest object
+    # this sensor can characterize (~300 N/m, see the README) to 10 times the default
+    # specimen (5000 N/m). The fixed law (impedance_scheduling: false) is too slow below
+    # 1000 N/m for the check: set the minimum to 1000 N/m with it.
+    object_stiffness_min_n_per_m: 300.0
     object_stiffness_max_n_per_m: 50000.0
+    # Force law scheduled on the online stiffness estimate (dF/dx in the approach's contact
+    # samples and the loading ramp): the target impedance keeps, on every object, the poles
+    # it has on the design stiffness (53.6 and 746 rad/s on 5000 N/m).
+    impedance_scheduling: true
+    impedance_design_stiffness_n_per_m: 5000.0
+    stiffness_window_s: 0.1

@@ -49,11 +49,17 @@ from .config import check_range
 from .errors import ConfigError
 from .safety import fault_code, GuardParams, SensorGuard
 from .stability import check_closed_loop, MODEL_FACTOR
+from .stiffness import StiffnessEstimator
 from .supervisor import Mode, Phase, SwitchingSupervisor
 from .trajectory import HermiteSpline, RetractPlan
 
 __all__ = ['ControllerParams', 'HighGainObserver', 'FPController', 'DriveState', 'sat',
            'drive_limit_sign', 'check_live_change', 'CONTACT_LOCKED']
+
+#: The exponent of the power law ``F ~ d^n`` on which the reachable force is extrapolated
+#: (:meth:`FPController._reachable`): a sphere's (Hertz), the fastest-stiffening contact the
+#: package models.
+REACH_EXPONENT = 1.5
 
 #: The longest gap between two processed samples that the laws integrate over, in control
 #: periods: a longer one (a stalled loop) counts as this long, so a pause never makes an
@@ -160,8 +166,11 @@ class ControllerParams:
     stage_mass_kg: float = 0.081
     stage_damping_n_s_per_m: float = 25.5
     stage_stiffness_n_per_m: float = 2.0e5
-    object_stiffness_min_n_per_m: float = 1000.0
+    object_stiffness_min_n_per_m: float = 300.0
     object_stiffness_max_n_per_m: float = 50000.0
+    impedance_scheduling: bool = True
+    impedance_design_stiffness_n_per_m: float = 5000.0
+    stiffness_window_s: float = 0.1
 
     def validate(self) -> None:
         """Raise :class:`ConfigError` naming the first inconsistent field."""
@@ -171,7 +180,8 @@ class ControllerParams:
                     'boundary_layer_2_m_per_s', 'observer_epsilon_s', 'observer_alpha_1',
                     'observer_alpha_2', 'f_p2f_n', 'f_f2p_n', 'spline_duration_s',
                     'track_time_constant_s', 'force_limit_n', 'safety_retract_m',
-                    'safety_retract_speed_m_per_s', 'stage_unresponsive_s']
+                    'safety_retract_speed_m_per_s', 'stage_unresponsive_s',
+                    'impedance_design_stiffness_n_per_m', 'stiffness_window_s']
         for name in positive:
             check_range(name, getattr(self, name), 0.0, low_open=True)
         for name in ('nominal_damping_n_s_per_m', 'eta_1_n_s_per_m', 'eta_2_n', 'eta_3_n',
@@ -205,6 +215,8 @@ class ControllerParams:
         check_range('stage_damping_n_s_per_m', self.stage_damping_n_s_per_m, 0.0)
         check_range('object_stiffness_max_n_per_m', self.object_stiffness_max_n_per_m,
                     self.object_stiffness_min_n_per_m)
+        check_range('impedance_design_stiffness_n_per_m', self.impedance_design_stiffness_n_per_m,
+                    self.object_stiffness_min_n_per_m, self.object_stiffness_max_n_per_m)
         f = MODEL_FACTOR
         for name, stage in (('nominal_mass_kg', 'stage_mass_kg'),
                             ('nominal_stiffness_n_per_m', 'stage_stiffness_n_per_m')):
@@ -314,6 +326,9 @@ class ControlOutput:
     s_f: float
     drive_limited_s: float = 0.0
     fault: int = 0
+    stiffness_n_per_m: float = math.nan
+    force_reachable_n: float = math.nan
+    unreachable_s: float = 0.0
 
 
 class FPController:
@@ -332,6 +347,7 @@ class FPController:
                                          params.observer_alpha_1, params.observer_alpha_2)
         self.supervisor = SwitchingSupervisor(params.f_p2f_n, params.f_f2p_n,
                                               params.debounce_samples)
+        self.estimator = StiffnessEstimator(params.stiffness_window_s)
         self.reset(0.0)
 
     def set_params(self, params: ControllerParams) -> None:
@@ -346,6 +362,12 @@ class FPController:
         s = self.supervisor
         s.f_p2f_n, s.f_f2p_n, s.debounce = (params.f_p2f_n, params.f_f2p_n,
                                             params.debounce_samples)
+        self.estimator.window_s = params.stiffness_window_s
+        if not params.impedance_scheduling:
+            self._k_sched, self.schedule = params.impedance_design_stiffness_n_per_m, 1.0
+            self.v_ff = 0.0
+        elif self.k_est is not None:
+            self._adopt(self.k_est)
 
     def reset(self, position_m: float, start_effort_n: float | None = None) -> None:
         """Position mode, at rest at the measured ``position_m``, no integral history.
@@ -363,7 +385,16 @@ class FPController:
         self.int_f = 0.0
         self.x_sw = position_m
         self.v_sw = 0.0
+        self.x_ff = self.v_ff = 0.0
         self.u_hold = 0.0
+        self.estimator.reset()
+        self.k_est: float | None = None      # the last accepted estimate (N/m)
+        self._approach_k: float | None = None
+        self._k_sched = self.p.impedance_design_stiffness_n_per_m
+        self.schedule = 1.0                  # design stiffness / scheduled stiffness
+        self.force_reachable_n = math.nan
+        self.unreachable_s = 0.0
+        self._phase_prev: Phase | None = None
         self.spline: HermiteSpline | None = None
         self.retract = None
         self._segment = None
@@ -441,12 +472,91 @@ class FPController:
         p = self.p
         ratio = p.nominal_mass_kg / p.impedance_mass_kg
         return (p.nominal_damping_n_s_per_m * v_hat + p.nominal_stiffness_n_per_m * y + f
-                - ratio * (p.impedance_damping_n_s_per_m * v_hat + f - fd))
+                - ratio * (p.impedance_damping_n_s_per_m * (v_hat - self.v_ff)
+                           + (f - fd) * self.schedule))
 
     def _s_f(self, y: float, v_hat: float) -> float:
         p = self.p
-        return ((v_hat - self.v_sw) + p.impedance_damping_n_s_per_m / p.impedance_mass_kg
-                * (y - self.x_sw) + self.int_f / p.impedance_mass_kg)
+        return ((v_hat - self.v_ff - self.v_sw) + p.impedance_damping_n_s_per_m
+                / p.impedance_mass_kg * (y - self.x_sw - self.x_ff)
+                + self.int_f / p.impedance_mass_kg)
+
+    # -- the stiffness estimate and the schedule ---------------------------------------------
+    @property
+    def stiffness_n_per_m(self) -> float:
+        """The contact stiffness the force law is scheduled on (N/m): the online estimate
+        within the stated object range, else ``impedance_design_stiffness_n_per_m``.
+        """
+        return self._k_sched
+
+    def _estimate(self, position_m: float, force_n: float, phase: Phase, fd_rate: float,
+                  dt: float) -> None:
+        """Feed the stiffness estimator (see :mod:`.stiffness` for where, and why there)."""
+        est = self.estimator
+        touching = force_n > self.touch_n
+        if self.supervisor.mode is Mode.POSITION:
+            if phase is Phase.APPROACH and touching:
+                self._approach_k = est.update(position_m, force_n, dt) or self._approach_k
+            elif self._approach_k is None:
+                est.clear()
+            return
+        if phase is Phase.LOADING and fd_rate > 0.0 and touching:
+            k = est.update(position_m, force_n, dt)
+            if k is not None:
+                self._adopt(k)
+
+    @property
+    def touch_n(self) -> float:
+        """The measured force above which the approach's samples feed the estimate: a
+        third of F_P2F (5 mN by default: four times the Nano17's noise, so the free-space
+        samples stay out).
+        """
+        return self.p.f_p2f_n / 3.0
+
+    def _new_contact(self) -> None:
+        """A new approach: the next object is not the last one; back to the design."""
+        self.estimator.reset()
+        self.k_est = self._approach_k = None
+        self._k_sched = self.p.impedance_design_stiffness_n_per_m
+        self.schedule = 1.0
+
+    def _adopt(self, k: float) -> None:
+        p = self.p
+        self.k_est = k
+        if p.impedance_scheduling:
+            self._k_sched = min(max(k, p.object_stiffness_min_n_per_m),
+                                p.object_stiffness_max_n_per_m)
+            self.schedule = p.impedance_design_stiffness_n_per_m / self._k_sched
+
+    def _reachable(self, position_m: float, force_n: float, phase: Phase, force_segment,
+                   fd: float, dt: float) -> None:
+        """In the loading: the largest force that the travel the controller allows (to the
+        contact point plus ``max_indentation_m``) can give, and how long it has stayed below
+        the loading's target.
+
+        From the present force ``F`` and tangent stiffness ``k`` (the upper end of the
+        estimate's 95 % interval), the contact extrapolated as a power law ``F ~ d^n`` with
+        the tangent ``k = n F / d``: ``F_max = F (1 + k r / (n F))^n`` over the room ``r``.
+        ``n`` = :data:`REACH_EXPONENT` (1.5, a sphere: Hertz): for a given (F, k) the bound
+        grows with ``n``, so no contact that stiffens no faster than a sphere's (a spring, a
+        flat punch: ``n = 1``) is judged unreachable while it is reachable; a spring is judged
+        late (the bound is exact for it only near the limit), a hopeless target at once.
+        """
+        if self.supervisor.mode is not Mode.FORCE or phase is not Phase.LOADING \
+                or self.k_est is None:
+            self.force_reachable_n = math.nan
+            self.unreachable_s = 0.0
+            return
+        room = max(self.x_sw + self.guard.p.max_indentation_m - position_m, 0.0)
+        k_hi = self.k_est + 2.0 * self.estimator.std_error
+        n = REACH_EXPONENT
+        f = max(force_n, self.touch_n)
+        self.force_reachable_n = f * (1.0 + k_hi * room / (n * f)) ** n
+        target = getattr(force_segment, 'f1_n', fd)
+        if self.force_reachable_n < target:
+            self.unreachable_s += dt
+        else:
+            self.unreachable_s = 0.0
 
     def _robust_f(self, s: float) -> float:
         p = self.p
@@ -530,9 +640,13 @@ class FPController:
                 self.tripped = False             # a new plan from the task takes over
             else:
                 position_segment = self._safety_move
+        fd, fd_rate = force_segment.evaluate(t) if force_segment is not None else (0.0, 0.0)
+        if phase is Phase.APPROACH and self._phase_prev is not Phase.APPROACH:
+            self._new_contact()
+        self._phase_prev = phase
+        self._estimate(position_m, force_n, phase, fd_rate, dt)
         switched = self.supervisor.update(phase, force_n)
         mode = self.supervisor.mode
-        fd = force_segment.evaluate(t)[0] if force_segment is not None else 0.0
         s_p = s_f = 0.0
         if mode is not Mode.FORCE or switched:
             self.drive_limited_s = 0.0
@@ -543,13 +657,20 @@ class FPController:
                 s_prev = ed + p.lambda_1_per_s * e + p.lambda_2_per_s2 * self.int_e
                 u_prev = base + self._robust_p(s_prev)
                 self.x_sw, self.v_sw, self.int_f = position_m, v_hat, 0.0
+                if self._approach_k is not None:              # measured on the way in
+                    self._adopt(self._approach_k)
+                self.x_ff = 0.0
+                self.v_ff = fd_rate / self._k_sched if p.impedance_scheduling else 0.0
                 self.u_hold = u_prev - self._force_terms(position_m, v_hat, force_n, fd)
                 self.x_ref, self.v_ref = xd, vd
             else:
                 # u falls as int_f grows: at the upper limit a negative increment would push
                 # harder, at the lower limit a positive one pull harder
+                if p.impedance_scheduling:                    # the force rate's position
+                    self.v_ff = fd_rate / self._k_sched
+                    self.x_ff += self.v_ff * dt
                 if drive.applied and drive.limit * (force_n - fd) >= 0:
-                    self.int_f += (force_n - fd) * dt
+                    self.int_f += (force_n - fd) * self.schedule * dt
                 else:
                     self.counts['frozen_integrals'] += 1
                 # how long the drive has been unable to move the force towards its reference
@@ -593,10 +714,13 @@ class FPController:
             s_p = ed + p.lambda_1_per_s * e + p.lambda_2_per_s2 * self.int_e
             u = base + self._robust_p(s_p)
             self.x_ref, self.v_ref = xd, vd
+        self._reachable(position_m, force_n, phase, force_segment, fd, dt)
         self.last_u = u
         out = ControlOutput(u, mode, switched, self.x_ref, self.v_ref, fd, s_p, s_f,
                             self.drive_limited_s,
-                            fault_code(self.fault) if self.fault else 0)
+                            fault_code(self.fault) if self.fault else 0,
+                            math.nan if self.k_est is None else self.k_est,
+                            self.force_reachable_n, self.unreachable_s)
         self._last_out = out
         return out
 

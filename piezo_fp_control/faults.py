@@ -95,6 +95,8 @@ class _Injector:
             self.detect(t, f'interlock: {sim.interlock.reason}')
         if sim.ctrl.fault:
             self.detect(t, f'controller: {sim.ctrl.fault}')
+        if sim.task.reason:
+            self.detect(t, f'sequencer: {sim.task.reason}')
 
     @staticmethod
     def _reactions(sim) -> dict:

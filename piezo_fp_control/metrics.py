@@ -94,9 +94,13 @@ SERIES_FIELDS = (
 
 #: Values of the controller's per-sample state message, in order.
 #: ``f_meas``: the force the controller used; ``drive_limited_s``: how long the drive has been
-#: held at its limit against the force error (see :class:`.FPController`).
+#: held at its limit against the force error (see :class:`.FPController`);
+#: ``stiffness_est``: the online contact-stiffness estimate in N/m (NaN before one);
+#: ``force_reachable``: the largest force the travel left gives on it in the loading (N, NaN
+#: elsewhere); ``unreachable_s``: how long that has been short of the loading's target.
 STATE_NAMES = ('x_ref', 'v_ref', 'f_ref', 's_p', 's_f', 'x_hat', 'v_hat', 'x_meas', 'mode',
-               'switched', 'f_meas', 'drive_limited_s', 'fault')
+               'switched', 'f_meas', 'drive_limited_s', 'fault', 'stiffness_est',
+               'force_reachable', 'unreachable_s')
 
 
 def assemble_series(data: dict, events: list, t_done_ns: int | None) -> tuple[dict, int]:

@@ -133,6 +133,17 @@ _DOCS: dict[str, tuple[str, float | None, float | None]] = {
                                      '(closed-loop check)', 0.0, 1e8),
     'object_stiffness_max_n_per_m': ('stiffest object the force law must be stable on '
                                      '(closed-loop check)', 0.0, 1e8),
+    'impedance_scheduling': ('schedule the force law on the online contact-stiffness estimate, '
+                             'so that the target impedance keeps the poles it has on '
+                             'impedance_design_stiffness_n_per_m whatever the object (and feed '
+                             'the force rate forward); false: the fixed law', None, None),
+    'impedance_design_stiffness_n_per_m': ('the object stiffness on which impedance_mass_kg and '
+                                           'impedance_damping_n_s_per_m are designed, and the '
+                                           'schedule before an estimate (within the object '
+                                           'range)', 0.0, 1e8),
+    'stiffness_window_s': ('time constant of the online stiffness estimate (exponentially '
+                           'weighted least-squares slope of force against position)',
+                           0.0, 10.0),
     # compensator; stage interlock (piezo_fp_control/safety.py)
     'slew_rate_v_per_s': ('voltage slew-rate limit (compensator: 0 = none; stage interlock: '
                           'always on, > 0)', 0.0, 1e6),

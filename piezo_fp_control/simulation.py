@@ -350,6 +350,7 @@ def run_experiment(cfg: SimConfig, model: ModifiedPI,
     started = False
     drive = DriveState(applied=False)        # sample 0: no command applied yet
     limited = None                           # (t, drive_limited_s, force) of the last sample
+    reach = None                             # (t, unreachable_s, reachable force, stiffness)
     tripped_seen = fault_seen = False
     seen_counts = _absorbed_counts(interlock, ctrl)
     seen_signature = _absorbed_signature(interlock, ctrl)
@@ -368,7 +369,8 @@ def run_experiment(cfg: SimConfig, model: ModifiedPI,
         if interlock.tripped and not tripped_seen:
             tripped_seen = True
             task.on_loop(t, 'failed', f'interlock: {interlock.reason}', ctrl.x_ref, 0.0)
-        phase = task.step(t, mode, t_switch, x_switch, limited) if started else Phase.IDLE
+        phase = task.step(t, mode, t_switch, x_switch, limited, reach) if started \
+            else Phase.IDLE
         x_in, f_in = meas.position_m, meas.force_n
         if h_input:
             x_in, f_in = h_input(t, phase, x_in, f_in)
@@ -384,6 +386,7 @@ def run_experiment(cfg: SimConfig, model: ModifiedPI,
             fault_seen = True
             task.on_fault(t, fault_reason(out.fault), out.x_ref_m)
         limited = (t, out.drive_limited_s, f_in)
+        reach = (t, out.unreachable_s, out.force_reachable_n, out.stiffness_n_per_m)
         if out.switched:
             t_switch, x_switch = t, x_in
         mode = out.mode

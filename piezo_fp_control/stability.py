@@ -53,7 +53,8 @@ __all__ = ['PlantModel', 'LoopResult', 'StabilityReport', 'MAX_TIME_CONSTANT_S',
            'MODEL_FACTOR', 'DELAY_FRACTIONS', 'OBJECT_STIFFNESS_POINTS', 'GAIN_FIELDS',
            'radius_bound', 'nominal_plant', 'identified_plant', 'default_mismatch',
            'uncertainty_set', 'discretize', 'position_loop_matrix', 'force_loop_matrix',
-           'spectral_radius', 'object_stiffnesses', 'analyse', 'check_closed_loop']
+           'spectral_radius', 'object_stiffnesses', 'analyse', 'check_closed_loop',
+           'SCHEDULE_ERROR_FACTOR', 'scheduled_estimates']
 
 #: The slowest closed-loop mode accepted, in s: the spectral radius must stay below
 #: ``exp(-T / MAX_TIME_CONSTANT_S)`` (0.995 at 1 kHz). Why 0.2 s: a mode slower than that is
@@ -79,6 +80,11 @@ DELAY_FRACTIONS = (0.0, 0.5, 1.0)
 #: object, fast and delay-sensitive on a stiff one).
 OBJECT_STIFFNESS_POINTS = 5
 
+#: With ``impedance_scheduling``, the force law is checked scheduled on estimates this factor
+#: off the object's stiffness either way: the estimator accepts a slope whose standard error
+#: is at most 20 % of it (:mod:`.stiffness`), so a factor 2 is five standard errors away.
+SCHEDULE_ERROR_FACTOR = 2.0
+
 #: Settings that the closed-loop analysis depends on: the gains and the nominal model (a live
 #: change of any of them is checked, and refused while in contact).
 GAIN_FIELDS = ('nominal_mass_kg', 'nominal_damping_n_s_per_m', 'nominal_stiffness_n_per_m',
@@ -87,7 +93,8 @@ GAIN_FIELDS = ('nominal_mass_kg', 'nominal_damping_n_s_per_m', 'nominal_stiffnes
                'eta_3_n', 'eta_4_n_s_per_m', 'boundary_layer_2_m_per_s', 'observer_epsilon_s',
                'observer_alpha_1', 'observer_alpha_2', 'stage_mass_kg',
                'stage_damping_n_s_per_m', 'stage_stiffness_n_per_m',
-               'object_stiffness_min_n_per_m', 'object_stiffness_max_n_per_m')
+               'object_stiffness_min_n_per_m', 'object_stiffness_max_n_per_m',
+               'impedance_scheduling', 'impedance_design_stiffness_n_per_m')
 
 
 def radius_bound(control_rate_hz: float) -> float:
@@ -256,16 +263,18 @@ def position_loop_matrix(p: Any, plant: PlantModel, delay_fraction: float = 0.0
 
 
 def force_loop_matrix(p: Any, plant: PlantModel, object_stiffness_n_per_m: float,
-                      object_damping_n_s_per_m: float = 0.0, delay_fraction: float = 0.0
-                      ) -> np.ndarray:
+                      object_damping_n_s_per_m: float = 0.0, delay_fraction: float = 0.0,
+                      scheduled_n_per_m: float | None = None) -> np.ndarray:
     """``A`` of the impedance force law in contact with an object ``F_e = k_e x + c_e x'``
-    (inside the boundary layer; constants, which set the operating point, dropped).
+    (inside the boundary layer; constants, which set the operating point, dropped), the
+    law scheduled on the stiffness ``scheduled_n_per_m`` (default: the design stiffness,
+    ``sigma = 1``), ``sigma = impedance_design_stiffness / scheduled``::
 
-    ::
-
-        S_f = v^ + (C_c / M_c) y + int_f / M_c,     int_f += F_e T
-        u   = C v^ + K y + F_e - (M / M_c)(C_c v^ + F_e) - (eta_3 / eps_2 + eta_4) S_f
+        S_f = v^ + (C_c / M_c) y + int_f / M_c,     int_f += sigma F_e T
+        u   = C v^ + K y + F_e - (M / M_c)(C_c v^ + sigma F_e) - (eta_3 / eps_2 + eta_4) S_f
     """
+    sigma = 1.0 if scheduled_n_per_m is None else \
+        p.impedance_design_stiffness_n_per_m / scheduled_n_per_m
     ke, ce = object_stiffness_n_per_m, object_damping_n_s_per_m
     phi, g_prev, g_new = discretize(plant.mass_kg, plant.damping_n_s_per_m + ce,
                                     plant.stiffness_n_per_m + ke, plant.input_gain,
@@ -275,11 +284,11 @@ def force_loop_matrix(p: Any, plant: PlantModel, object_stiffness_n_per_m: float
     ratio = m / mc
     gain = p.eta_3_n / p.boundary_layer_2_m_per_s + p.eta_4_n_s_per_m
     law = np.zeros(6)
-    law[0] = k + (1.0 - ratio) * ke - gain * cc / mc
-    law[1] = (1.0 - ratio) * ce                       # the sensor sees c_e x' of the truth
+    law[0] = k + (1.0 - ratio * sigma) * ke - gain * cc / mc
+    law[1] = (1.0 - ratio * sigma) * ce               # the sensor sees c_e x' of the truth
     law[3] = c - ratio * cc - gain
     law[4] = -gain / mc
-    return _closed_loop(p, phi, g_prev, g_new, law, np.array([ke, ce]))
+    return _closed_loop(p, phi, g_prev, g_new, law, sigma * np.array([ke, ce]))
 
 
 def spectral_radius(a: np.ndarray) -> float:
@@ -293,17 +302,20 @@ def spectral_radius(a: np.ndarray) -> float:
 class LoopResult:
     """The spectral radius of one loop for one plant, delay and object."""
 
-    law: str                          # 'position' or 'force'
+    law: str                          # 'position', 'force' or 'force before the estimate'
     plant: str
     delay_fraction: float
     object_stiffness_n_per_m: float | None
     radius: float
+    scheduled_n_per_m: float | None = None
 
     def describe(self) -> str:
         """One line: which loop, where."""
         where = [self.plant]
         if self.object_stiffness_n_per_m is not None:
             where.append(f'object {self.object_stiffness_n_per_m:g} N/m')
+        if self.scheduled_n_per_m is not None:
+            where.append(f'scheduled on {self.scheduled_n_per_m:g} N/m')
         where.append('no delay' if self.delay_fraction == 0.0 else
                      f'command delay {self.delay_fraction:g} T')
         return f'{self.law} loop spectral radius {self.radius:.4g} ({", ".join(where)})'
@@ -316,16 +328,32 @@ class StabilityReport:
     bound: float
     position: LoopResult
     force: LoopResult
+    #: With ``impedance_scheduling``: the force law before an estimate (scheduled on the
+    #: design stiffness) on every object of the range, which must be stable (radius < 1),
+    #: not fast: the estimate replaces it within the approach or the first window of the
+    #: loading ramp.
+    force_prior: LoopResult | None = None
+
+    @property
+    def failing(self) -> list[LoopResult]:
+        """The loops beyond their bound."""
+        out = [r for r in (self.position, self.force) if r.radius >= self.bound]
+        if self.force_prior is not None and self.force_prior.radius >= 1.0:
+            out.append(self.force_prior)
+        return out
 
     @property
     def worst(self) -> LoopResult:
-        """The loop with the larger spectral radius (a failing one, if any fails)."""
-        return max((self.position, self.force), key=lambda r: r.radius)
+        """A failing loop, if any fails (the largest radius); else the loop with the larger
+        spectral radius of the two held to :attr:`bound`.
+        """
+        failing = self.failing
+        return max(failing or (self.position, self.force), key=lambda r: r.radius)
 
     @property
     def stable(self) -> bool:
-        """Both loops below the bound."""
-        return self.position.radius < self.bound and self.force.radius < self.bound
+        """Both loops below the bound (and the force law before an estimate stable)."""
+        return not self.failing
 
 
 def object_stiffnesses(p: Any) -> list[float]:
@@ -335,15 +363,35 @@ def object_stiffnesses(p: Any) -> list[float]:
     return [float(v) for v in np.geomspace(lo, hi, n)]
 
 
+def scheduled_estimates(p: Any, object_stiffness_n_per_m: float) -> list[float]:
+    """The stiffnesses the force law may be scheduled on while in contact with this object:
+    the object's own and a factor :data:`SCHEDULE_ERROR_FACTOR` either side, within the
+    stated range (the controller clips its estimate to it).
+    """
+    lo, hi = p.object_stiffness_min_n_per_m, p.object_stiffness_max_n_per_m
+    f = SCHEDULE_ERROR_FACTOR
+    ke = object_stiffness_n_per_m
+    return sorted({min(max(v, lo), hi) for v in (ke / f, ke, ke * f)})
+
+
 def _analyse(p: Any) -> StabilityReport:
     cases, matrices = [], []
     stiffnesses = object_stiffnesses(p)
+    scheduling = getattr(p, 'impedance_scheduling', False)
     for plant in uncertainty_set(p):
         for d in DELAY_FRACTIONS:
-            cases.append(('position', plant.name, d, None))
+            cases.append(('position', plant.name, d, None, None))
             matrices.append(position_loop_matrix(p, plant, d))
             for ke in stiffnesses:
-                cases.append(('force', plant.name, d, ke))
+                if not scheduling:
+                    cases.append(('force', plant.name, d, ke, None))
+                    matrices.append(force_loop_matrix(p, plant, ke, 0.0, d))
+                    continue
+                for kh in scheduled_estimates(p, ke):
+                    cases.append(('force', plant.name, d, ke, kh))
+                    matrices.append(force_loop_matrix(p, plant, ke, 0.0, d, kh))
+                cases.append(('force before the estimate', plant.name, d, ke,
+                              p.impedance_design_stiffness_n_per_m))
                 matrices.append(force_loop_matrix(p, plant, ke, 0.0, d))
     stack = np.array(matrices)
     if np.all(np.isfinite(stack)):
@@ -351,10 +399,11 @@ def _analyse(p: Any) -> StabilityReport:
     else:
         radii = [spectral_radius(a) for a in matrices]
     worst: dict[str, LoopResult] = {}
-    for (law, name, d, ke), r in zip(cases, radii):
+    for (law, name, d, ke, kh), r in zip(cases, radii):
         if law not in worst or r > worst[law].radius:
-            worst[law] = LoopResult(law, name, d, ke, float(r))
-    return StabilityReport(radius_bound(p.control_rate_hz), worst['position'], worst['force'])
+            worst[law] = LoopResult(law, name, d, ke, float(r), kh)
+    return StabilityReport(radius_bound(p.control_rate_hz), worst['position'], worst['force'],
+                           worst.get('force before the estimate'))
 
 
 @functools.lru_cache(maxsize=256)

@@ -8,7 +8,11 @@ start) -> done. If no contact is found within ``approach_max_distance_m`` the cy
 and retracts. If in loading or hold the drive stays at its limit with the force short of its
 reference for ``force_unreachable_s`` (the object is too soft, or too far, for the stage's
 travel), the force is not reachable: the cycle unloads at once from the force reached, then
-retracts, and ends ``aborted: force not reachable (<F> N at the travel limit)``.
+retracts, and ends ``aborted: force not reachable (<F> N at the travel limit)``. The same
+happens earlier, before the drive or the indentation limit is reached, when the controller's
+stiffness estimate says that the travel left to the indentation limit cannot give F_d
+(``reach``, :meth:`.FPController._reachable`): ``aborted: force not reachable: the measured
+stiffness ... gives at most ... N within max_indentation_m of the contact``.
 
 The real-time loop's health (:meth:`CellTask.on_loop`, from the stage's ``loop_status``)
 degrades the cycle as a careful operator would: a *degraded* loop stops the approach (the
@@ -97,6 +101,13 @@ class CellTask:
         self._reason: str | None = None
         self._paused_at: float | None = None
 
+    @property
+    def reason(self) -> str | None:
+        """Why the present cycle ends early (it aborts or unloads early), None while it
+        goes as planned.
+        """
+        return self._reason
+
     def start(self, t: float, position_m: float) -> None:
         """Begin a cycle at time ``t`` from the measured position ``position_m``."""
         p = self.p
@@ -117,7 +128,8 @@ class CellTask:
 
     def step(self, t: float, mode: Mode, mode_changed_at: float | None = None,
              position_at_change: float | None = None,
-             drive_limited: tuple[float, float, float] | None = None) -> Phase:
+             drive_limited: tuple[float, float, float] | None = None,
+             reach: tuple[float, float, float, float] | None = None) -> Phase:
         """Advance the phase machine given the controller's mode; returns the phase.
 
         ``mode_changed_at`` is the time of the controller's last switch (the stamp of its
@@ -125,7 +137,10 @@ class CellTask:
         whatever is started by a switch is anchored there, so the plan does not depend on
         when the sequencer heard of the switch. ``drive_limited``: (stamp, the controller's
         ``drive_limited_s``, measured force) of the controller's latest sample; the early
-        unloading it may start is anchored at that stamp, for the same reason.
+        unloading it may start is anchored at that stamp, for the same reason. ``reach``:
+        (stamp, the controller's ``unreachable_s``, its ``force_reachable_n``, its stiffness
+        estimate) of the same sample: the loading ends early, anchored the same way, once the
+        desired force has been out of reach of the allowed travel for ``force_unreachable_s``.
 
         Each new segment agrees with the one it replaces until well after it is issued (the
         force stays at F_P2F for ``contact_dwell_s`` after contact; the unloading ramp is
@@ -157,6 +172,14 @@ class CellTask:
             t_d, _, force = drive_limited
             self._unload_early(t_d + SEGMENT_LEAD_S, force, f'force not reachable '
                                f'({force:.3f} N at the travel limit)')
+        elif ph is Phase.LOADING and reach is not None and \
+                reach[1] >= p.force_unreachable_s - 1e-9:
+            t_r, _, reachable, k = reach
+            force = self.force_segment.evaluate(t_r)[0]
+            self._unload_early(t_r + SEGMENT_LEAD_S, force, f'force not reachable: the '
+                               f'measured stiffness {k:.4g} N/m gives at most {reachable:.3f} N '
+                               f'within max_indentation_m of the contact, F_d '
+                               f'{p.desired_force_n:g} N')
         elif ph is Phase.LOADING:
             if t >= self.force_segment.end_s:
                 self._enter(Phase.HOLD, self.force_segment.end_s)

@@ -217,7 +217,9 @@ def test_a_springs_damping_interval_covers_its_truth(preset_run, request):
     name, _, doc, cfg = preset_run
     if cfg.stage.object_model != 'kelvin_voigt':
         pytest.skip('no dashpot')
-    request.applymarker(pytest.mark.xfail(strict=True, reason='c is at the limit of the '
+    # not strict: with the scheduled force law the paper spring's interval covers c at the
+    # default seed, the stiff spring's does not; over seeds neither does reliably
+    request.applymarker(pytest.mark.xfail(strict=False, reason='c is at the limit of the '
                                           'sensor and sampled low (SPRING_DAMPING)'))
     for key in SPRING_DAMPING:
         entry = doc['parameters'][key]

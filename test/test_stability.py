@@ -149,8 +149,10 @@ def test_default_gains_pass_with_margin(default_config):
     # the object's damping (2 N s/m in the simulated stage) only adds damping
     for plant in st.uncertainty_set(DEFAULT):
         for ke in st.object_stiffnesses(DEFAULT):
-            a = st.force_loop_matrix(DEFAULT, plant, ke, 2.0, 0.0)
+            a = st.force_loop_matrix(DEFAULT, plant, ke, 2.0, 0.0, ke)
             assert st.spectral_radius(a) < st.radius_bound(DEFAULT.control_rate_hz)
+            a = st.force_loop_matrix(DEFAULT, plant, ke, 2.0, 0.0)     # before the estimate
+            assert st.spectral_radius(a) < 1.0
 
 
 @pytest.mark.parametrize('name, value', [
@@ -196,7 +198,7 @@ NEAR_BOUND = [('nominal_mass_kg', 2.0),
               ('impedance_damping_n_s_per_m', 0.5), ('impedance_damping_n_s_per_m', 2.0),
               ('eta_3_n', 2.0), ('eta_4_n_s_per_m', 0.5), ('eta_4_n_s_per_m', 2.0),
               ('boundary_layer_2_m_per_s', 0.5), ('observer_alpha_1', 2.0),
-              ('object_stiffness_min_n_per_m', 0.5), ('object_stiffness_max_n_per_m', 2.0)]
+              ('object_stiffness_max_n_per_m', 2.0)]
 
 
 @pytest.mark.parametrize('name, direction', NEAR_BOUND)
@@ -214,14 +216,47 @@ def test_refusal_sits_at_the_derived_bound(name, direction):
     assert 'closed loop not stable with margin' in err.value.reason
 
 
+def test_the_softest_object_bounds_the_fixed_law_only():
+    """The fixed law (no schedule) is too slow on soft objects: the range's minimum has a
+    bound; scheduled, the loop keeps its poles on any object and the law before the estimate
+    stays stable, so there is none down to 1 N/m."""
+    fixed = dataclasses.replace(DEFAULT, impedance_scheduling=False,
+                                object_stiffness_min_n_per_m=1000.0)
+    fixed.validate()
+    ok = [st.analyse(dataclasses.replace(fixed, object_stiffness_min_n_per_m=v)).stable
+          for v in (1000.0, 600.0, 300.0)]
+    assert ok[0] and not ok[2]
+    with pytest.raises(ConfigError) as err:
+        dataclasses.replace(fixed, object_stiffness_min_n_per_m=300.0).validate()
+    assert 'closed loop not stable with margin' in err.value.reason
+    for v in (300.0, 30.0, 1.0):
+        assert st.analyse(dataclasses.replace(DEFAULT, object_stiffness_min_n_per_m=v)).stable
+
+
+def test_the_schedule_is_checked_on_estimates_a_factor_off():
+    for ke in st.object_stiffnesses(DEFAULT):
+        est = st.scheduled_estimates(DEFAULT, ke)
+        lo, hi = DEFAULT.object_stiffness_min_n_per_m, DEFAULT.object_stiffness_max_n_per_m
+        assert min(max(ke / st.SCHEDULE_ERROR_FACTOR, lo), hi) == est[0]
+        assert min(max(ke * st.SCHEDULE_ERROR_FACTOR, lo), hi) == est[-1]
+    # scheduled on the object itself, the impedance has its design poles on any object:
+    # the same spectral radius (to the identified plant's K/(K + k_e) coupling) on each
+    plant = st.nominal_plant(DEFAULT)
+    radii = [st.spectral_radius(st.force_loop_matrix(DEFAULT, plant, ke, 0.0, 0.0, ke))
+             for ke in (300.0, 5000.0, 50000.0)]
+    assert max(radii) - min(radii) < 0.01, radii
+
+
 def test_static_ranges_and_the_exact_bounds():
     """Where the static ranges of validate() stand against the exact bounds of the default
     design: the rate-bound ones are wider (the closed loop decides); the nominal mass's
-    factor 2 is the tighter one below (0.45 x would still be stable: the plausibility rule
-    decides there)."""
+    factor 2 is near the closed loop's own bound below (the schedule on the softest object
+    makes the closed loop the tighter one, at about 0.53 x)."""
     w_n = math.pi * DEFAULT.control_rate_hz
     lo, hi = _bound('nominal_mass_kg', 0.5), _bound('nominal_mass_kg', 2.0)
-    assert lo < DEFAULT.stage_mass_kg / st.MODEL_FACTOR < hi < DEFAULT.stage_mass_kg * 2
+    print(f'nominal mass bounds {lo:.4g} .. {hi:.4g} kg')
+    assert DEFAULT.stage_mass_kg / st.MODEL_FACTOR * 0.9 < lo < DEFAULT.nominal_mass_kg < hi \
+        < DEFAULT.stage_mass_kg * 2
     lo, hi = _bound('nominal_stiffness_n_per_m', 0.5), _bound('nominal_stiffness_n_per_m', 2.0)
     assert DEFAULT.stage_stiffness_n_per_m / 2 < lo < hi < DEFAULT.stage_stiffness_n_per_m * 2
     assert _bound('lambda_1_per_s', 2.0) < w_n
@@ -252,7 +287,7 @@ def test_the_model_factor_on_each_side(name, stage):
     ('nominal_mass_kg', 0.2, 'factor 2'), ('nominal_stiffness_n_per_m', 9e4, 'factor 2'),
     ('lambda_1_per_s', 3200.0, 'Nyquist'), ('lambda_2_per_s2', 1e7, 'Nyquist'),
     ('impedance_damping_n_s_per_m', 400.0, 'impedance pole'),
-    ('object_stiffness_max_n_per_m', 500.0, '>= 1000')])
+    ('object_stiffness_max_n_per_m', 200.0, '>= 300')])
 def test_static_ranges_name_the_field_and_the_reason(name, value, words):
     with pytest.raises(ConfigError) as err:
         dataclasses.replace(DEFAULT, **{name: value}).validate()

@@ -419,7 +419,8 @@ class FpController(Node):
         st.header.stamp = stamp
         st.position = [out.x_ref_m, out.v_ref_m_per_s, out.f_ref_n, out.s_p, out.s_f,
                        self.ctrl.observer.x, self.ctrl.observer.v, x, float(out.mode),
-                       1.0 if out.switched else 0.0, f, out.drive_limited_s, float(out.fault)]
+                       1.0 if out.switched else 0.0, f, out.drive_limited_s, float(out.fault),
+                       out.stiffness_n_per_m, out.force_reachable_n, out.unreachable_s]
         self.pub_state.publish(st)
         if out.switched:
             self._publish_mode(Header(stamp=stamp))

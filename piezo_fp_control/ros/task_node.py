@@ -167,7 +167,9 @@ class CellTaskNode(Node):
         if self.task.phase is not Phase.IDLE:
             before = self.task.phase
             phase = self.task.step(t, mode, self.t_switch, self.x_switch,
-                                   (t, values[_I['drive_limited_s']], values[_I['f_meas']]))
+                                   (t, values[_I['drive_limited_s']], values[_I['f_meas']]),
+                                   (t, values[_I['unreachable_s']],
+                                    values[_I['force_reachable']], values[_I['stiffness_est']]))
             if phase is Phase.DONE and before is not Phase.DONE:
                 self.pub_outcome.publish(Header(stamp=to_stamp(t),
                                                 frame_id=self.task.outcome or ''))

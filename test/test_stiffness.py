@@ -1,0 +1,142 @@
+"""The online stiffness estimate, the scheduled force law and the reachability judgement."""
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+
+from piezo_fp_control.control import ControllerParams, FPController
+from piezo_fp_control.stiffness import StiffnessEstimator
+from piezo_fp_control.supervisor import Mode, Phase
+from piezo_fp_control.task import CellTask, TaskParams
+from piezo_fp_control.trajectory import ForceProfile, Move
+
+DT = 1e-3
+NOISE_N = 1.2e-3          # the Nano17's noise of the simulated stage
+LSB_N = 1 / 320           # and its resolution
+
+
+def _ramp(k, speed, n, noise, seed=1, lsb=0.0):
+    rng = np.random.default_rng(seed)
+    x = 100e-6 + speed * DT * np.arange(n)
+    f = k * (x - x[0]) + 0.02 + noise * rng.standard_normal(n)
+    if lsb:
+        f = np.round(f / lsb) * lsb
+    return x, f
+
+
+@pytest.mark.parametrize('k', [300.0, 5000.0, 20000.0])
+def test_slope_of_a_noisy_quantised_ramp_within_its_own_error(k):
+    """A loading ramp of the Nano17 (1.2 mN noise, 3.1 mN steps): the accepted slope lies
+    within 3 of its own standard errors of the truth, and that error is at most 20 % of it
+    (the acceptance rule)."""
+    est = StiffnessEstimator(0.1)
+    speed = 0.1 / k                          # 0.1 N/s, the loading ramp's order
+    x, f = _ramp(k, speed, 400, NOISE_N, lsb=LSB_N)
+    for xi, fi in zip(x, f):
+        est.update(xi, fi, DT)
+    assert est.value is not None
+    assert est.std_error <= 0.2 * est.value
+    assert abs(est.value - k) < 3 * est.std_error, (est.value, est.std_error)
+
+
+def test_no_slope_from_noise_alone_and_none_from_a_held_position():
+    est = StiffnessEstimator(0.1)
+    rng = np.random.default_rng(3)
+    for i in range(500):                     # free space: the position moves, no force
+        est.update(100e-6 + 20e-6 * DT * i, NOISE_N * rng.standard_normal(), DT)
+    assert est.value is None
+    est = StiffnessEstimator(0.1)
+    for i in range(500):                     # a hold: the force moves, no position
+        est.update(120e-6, 0.15 + NOISE_N * rng.standard_normal(), DT)
+    assert est.value is None
+
+
+def test_rounding_does_not_matter_at_nanometres():
+    """Centred sums: the same slope for positions near 0 and near 0.4 mm."""
+    out = []
+    for offset in (0.0, 400e-6):
+        est = StiffnessEstimator(0.1)
+        x, f = _ramp(5000.0, 20e-6, 200, 1e-4, seed=5)
+        for xi, fi in zip(x + offset, f):
+            est.update(xi, fi, DT)
+        out.append(est.value)
+    assert out[0] == pytest.approx(out[1], rel=1e-9)
+
+
+def _contact(ctrl, k, speed, steps, phase=Phase.LOADING, fd_rate=0.0):
+    """Drive the controller along an ideal contact (no plant: the estimate and the schedule
+    only): the force k * indentation, measured exactly."""
+    seg = ForceProfile(0.0, 0.015, 0.015)
+    if fd_rate:
+        seg = ForceProfile(0.0, 0.015, 0.15, 0.0, 1.5)
+    move = Move(0.0, 0.0, 1e-3, speed, 1.0, start_at_speed=True)
+    out = None
+    for i in range(steps):
+        t = ctrl._t_prev + DT if ctrl._t_prev is not None else 0.0
+        x = 100e-6 + speed * t
+        out = ctrl.step(t, x, max(k * (x - 100e-6 - 1e-6), 0.0), phase, move, seg)
+    return out
+
+
+def test_the_approach_measures_the_contact_and_the_switch_adopts_it():
+    ctrl = FPController(ControllerParams())
+    ctrl.reset(100e-6)
+    k = 20000.0
+    out = _contact(ctrl, k, 20e-6, 200, Phase.APPROACH)
+    assert ctrl.mode is Mode.FORCE                     # 15 mN at 1.75 um into the object
+    assert out.stiffness_n_per_m == pytest.approx(k, rel=1e-6)
+    assert ctrl.schedule == pytest.approx(ControllerParams().impedance_design_stiffness_n_per_m
+                                          / k, rel=1e-6)
+
+
+def test_scheduling_off_is_the_fixed_law():
+    """Without the schedule the law is the one before it: no feed-forward, sigma 1."""
+    p = dataclasses.replace(ControllerParams(), impedance_scheduling=False,
+                            object_stiffness_min_n_per_m=1000.0)
+    ctrl = FPController(p)
+    ctrl.reset(100e-6)
+    _contact(ctrl, 20000.0, 20e-6, 300, Phase.APPROACH)
+    assert ctrl.schedule == 1.0 and ctrl.v_ff == 0.0
+    assert ctrl.k_est == pytest.approx(20000.0, rel=1e-6)   # still measured and reported
+
+
+def test_reachability_from_the_estimate_and_the_room_left():
+    """In the loading, the power-law bound on the room to contact + max_indentation;
+    judged against the target."""
+    ctrl = FPController(ControllerParams())
+    ctrl.reset(100e-6)
+    k = 500.0
+    _contact(ctrl, k, 20e-6, 2000, Phase.APPROACH)   # 30 um in: switched, k measured
+    assert ctrl.mode is Mode.FORCE
+    out = _contact(ctrl, k, 20e-6, 300, Phase.LOADING, fd_rate=1.0)
+    x = ctrl.observer.x
+    room = ctrl.x_sw + ctrl.guard.p.max_indentation_m - (100e-6 + 20e-6 * ctrl._t_prev)
+    force = k * (100e-6 + 20e-6 * ctrl._t_prev - 101e-6)
+    assert room > 0 and x > 0
+    n = 1.5
+    bound = force * (1 + (k + 2 * ctrl.estimator.std_error) * room / (n * force)) ** n
+    assert out.force_reachable_n == pytest.approx(bound, rel=1e-9)
+    assert out.force_reachable_n >= force + k * room     # never below the tangent line
+    assert out.force_reachable_n < 0.15
+    assert out.unreachable_s == pytest.approx(300 * DT, rel=1e-6)
+
+
+def test_the_task_unloads_early_on_an_unreachable_force():
+    p = TaskParams()
+    task = CellTask(p)
+    task.start(0.0, 0.0)
+    task.step(1.0, Mode.FORCE, 1.0, 30e-6)
+    assert task.phase is Phase.LOADING
+    task.step(1.2, Mode.FORCE, 1.0, 30e-6, None, (1.2, 0.1, 0.03, 520.0))
+    assert task.phase is Phase.LOADING                 # not yet for force_unreachable_s
+    task.step(1.3, Mode.FORCE, 1.0, 30e-6, None, (1.3, p.force_unreachable_s, 0.03, 520.0))
+    assert task.phase is Phase.UNLOADING
+    assert 'force not reachable' in task._reason and '520 N/m' in task._reason
+    # the unloading starts from the reference at the judgement, never above it
+    cut = 1.3 + 0.05
+    assert task.force_segment.evaluate(cut + 1e-6)[0] <= \
+        ForceProfile(1.0, p.f_p2f_n, p.desired_force_n, p.contact_dwell_s,
+                     p.loading_s).evaluate(1.3)[0] + 1e-12
+    assert math.isfinite(task.force_segment.end_s)
