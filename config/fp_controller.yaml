@@ -37,14 +37,20 @@ fp_controller:
     stage_damping_n_s_per_m: 25.5
     stage_stiffness_n_per_m: 2.0e+5
     # Objects the force law must be stable on (closed-loop check): from the softest object
-    # this sensor can characterize (~300 N/m, see the README) to 10 times the default
-    # specimen (5000 N/m). The fixed law (impedance_scheduling: false) is too slow below
-    # 1000 N/m for the check: set the minimum to 1000 N/m with it.
+    # this sensor can characterize (~300 N/m, see the README) to 6 times the default
+    # specimen (5000 N/m): 1.5 times the stiff preset. Scheduled, the law passes the check
+    # up to 3e4 N/m at 500 Hz (4e4 fails there: one period of command delay on the stiffest
+    # object) and far beyond at 1 kHz. The fixed law (impedance_scheduling: false) is too
+    # slow below 1000 N/m for the check: set the minimum to 1000 N/m with it.
     object_stiffness_min_n_per_m: 300.0
-    object_stiffness_max_n_per_m: 50000.0
+    object_stiffness_max_n_per_m: 30000.0
     # Force law scheduled on the online stiffness estimate (dF/dx in the approach's contact
     # samples and the loading ramp): the target impedance keeps, on every object, the poles
     # it has on the design stiffness (53.6 and 746 rad/s on 5000 N/m).
     impedance_scheduling: true
     impedance_design_stiffness_n_per_m: 5000.0
     stiffness_window_s: 0.1
+    # Guarded approach: from the touch (two force samples above F_P2F / 3) to the switch, at
+    # most this speed (0: the paper's constant velocity up to the switch).
+    contact_speed_m_per_s: 20.0e-6
+    contact_decel_m_per_s2: 0.05

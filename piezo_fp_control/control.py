@@ -51,7 +51,7 @@ from .safety import fault_code, GuardParams, SensorGuard
 from .stability import check_closed_loop, MODEL_FACTOR
 from .stiffness import StiffnessEstimator
 from .supervisor import Mode, Phase, SwitchingSupervisor
-from .trajectory import HermiteSpline, RetractPlan
+from .trajectory import HermiteSpline, Move, RetractPlan
 
 __all__ = ['ControllerParams', 'HighGainObserver', 'FPController', 'DriveState', 'sat',
            'drive_limit_sign', 'check_live_change', 'CONTACT_LOCKED']
@@ -167,10 +167,12 @@ class ControllerParams:
     stage_damping_n_s_per_m: float = 25.5
     stage_stiffness_n_per_m: float = 2.0e5
     object_stiffness_min_n_per_m: float = 300.0
-    object_stiffness_max_n_per_m: float = 50000.0
+    object_stiffness_max_n_per_m: float = 30000.0
     impedance_scheduling: bool = True
     impedance_design_stiffness_n_per_m: float = 5000.0
     stiffness_window_s: float = 0.1
+    contact_speed_m_per_s: float = 20e-6
+    contact_decel_m_per_s2: float = 0.05
 
     def validate(self) -> None:
         """Raise :class:`ConfigError` naming the first inconsistent field."""
@@ -181,11 +183,12 @@ class ControllerParams:
                     'observer_alpha_2', 'f_p2f_n', 'f_f2p_n', 'spline_duration_s',
                     'track_time_constant_s', 'force_limit_n', 'safety_retract_m',
                     'safety_retract_speed_m_per_s', 'stage_unresponsive_s',
-                    'impedance_design_stiffness_n_per_m', 'stiffness_window_s']
+                    'impedance_design_stiffness_n_per_m', 'stiffness_window_s',
+                    'contact_decel_m_per_s2']
         for name in positive:
             check_range(name, getattr(self, name), 0.0, low_open=True)
         for name in ('nominal_damping_n_s_per_m', 'eta_1_n_s_per_m', 'eta_2_n', 'eta_3_n',
-                     'eta_4_n_s_per_m'):
+                     'eta_4_n_s_per_m', 'contact_speed_m_per_s'):
             check_range(name, getattr(self, name), 0.0)
         if self.debounce_samples < 1:
             raise ConfigError('debounce_samples', f'must be >= 1, got {self.debounce_samples}')
@@ -395,6 +398,9 @@ class FPController:
         self.force_reachable_n = math.nan
         self.unreachable_s = 0.0
         self._phase_prev: Phase | None = None
+        self._touches = 0
+        self._guarded: list[float] | None = None   # [x, v] of the guarded approach
+        self._guard_seg = None
         self.spline: HermiteSpline | None = None
         self.retract = None
         self._segment = None
@@ -515,10 +521,36 @@ class FPController:
 
     def _new_contact(self) -> None:
         """A new approach: the next object is not the last one; back to the design."""
+        self._touches = 0
+        self._guarded = None
         self.estimator.reset()
         self.k_est = self._approach_k = None
         self._k_sched = self.p.impedance_design_stiffness_n_per_m
         self.schedule = 1.0
+
+    def _guard_contact(self, phase: Phase, segment, force_n: float, dt: float) -> None:
+        """The guarded approach: from the touch (two samples in a row above
+        :attr:`touch_n`) to the switch, the approach goes on at no more than
+        ``contact_speed_m_per_s``, reached at ``contact_decel_m_per_s2`` from the planned
+        reference, which stays C1. Why: the force rises ``k v T`` a sample at the speed ``v``;
+        on a 20 kN/m object at 100 um/s that is 2 mN, more than the 7.9 % of F_P2F that the
+        contact overshoot may reach, whatever the law does after the switch. 0 turns it off
+        (the paper's constant velocity up to the switch).
+        """
+        p = self.p
+        if phase is not Phase.APPROACH or self.supervisor.mode is not Mode.POSITION \
+                or p.contact_speed_m_per_s <= 0.0 or not isinstance(segment, Move) \
+                or self.tripped or (self._guarded is not None and segment is not self._guard_seg):
+            self._guarded = None                 # another plan, or no approach: it decides
+            return
+        if self._guarded is None:
+            self._touches = self._touches + 1 if force_n > self.touch_n else 0
+            if self._touches < 2 or self.v_ref <= p.contact_speed_m_per_s:
+                return
+            self._guarded, self._guard_seg = [self.x_ref, self.v_ref], segment
+        g = self._guarded
+        g[1] = max(g[1] - p.contact_decel_m_per_s2 * dt, p.contact_speed_m_per_s)
+        g[0] = min(g[0] + g[1] * dt, max(segment.end_m, g[0]))
 
     def _adopt(self, k: float) -> None:
         p = self.p
@@ -645,6 +677,7 @@ class FPController:
             self._new_contact()
         self._phase_prev = phase
         self._estimate(position_m, force_n, phase, fd_rate, dt)
+        self._guard_contact(phase, position_segment, force_n, dt)
         switched = self.supervisor.update(phase, force_n)
         mode = self.supervisor.mode
         s_p = s_f = 0.0
@@ -788,4 +821,8 @@ class FPController:
             return self.retract.evaluate(t)
         if segment is None:
             return self.x_ref, 0.0, 0.0
+        if self._guarded is not None and segment is self._guard_seg:
+            x, v = self._guarded
+            return x, v, (-self.p.contact_decel_m_per_s2 if v > self.p.contact_speed_m_per_s
+                          else 0.0)
         return segment.evaluate(t)

@@ -141,6 +141,12 @@ _DOCS: dict[str, tuple[str, float | None, float | None]] = {
                                            'impedance_damping_n_s_per_m are designed, and the '
                                            'schedule before an estimate (within the object '
                                            'range)', 0.0, 1e8),
+    'contact_speed_m_per_s': ('guarded approach: from the touch (two force samples in a row above '
+                              'F_P2F / 3) to the P2F switch, the approach goes on at no more '
+                              'than this speed (the force rises k v T a sample); 0: the '
+                              "paper's constant velocity up to the switch", 0.0, 1e-3),
+    'contact_decel_m_per_s2': ('guarded approach: the deceleration from the planned approach '
+                               'speed to contact_speed_m_per_s', 0.0, 100.0),
     'stiffness_window_s': ('time constant of the online stiffness estimate (exponentially '
                            'weighted least-squares slope of force against position)',
                            0.0, 10.0),

@@ -414,6 +414,11 @@ def analyse(p: Any) -> StabilityReport:
     return _analyse(p)
 
 
+def _shown(value: Any) -> str:
+    """A setting as a params file writes it."""
+    return ('true' if value else 'false') if isinstance(value, bool) else f'{value:g}'
+
+
 def check_closed_loop(p: Any, reference: Any = None) -> StabilityReport:
     """Raise :class:`ConfigError` if the closed loop is not stable with margin (see the
     module docstring); returns the report otherwise.
@@ -433,7 +438,7 @@ def check_closed_loop(p: Any, reference: Any = None) -> StabilityReport:
     worst = report.worst
     fix = ''
     if blamed:
-        fix = '; ' + ', '.join(f'{f} = {getattr(reference, f):g}' for f in blamed) + \
+        fix = '; ' + ', '.join(f'{f} = {_shown(getattr(reference, f))}' for f in blamed) + \
             (' restores it' if len(blamed) == 1 else ' each restore it')
     raise ConfigError(names[0], f'closed loop not stable with margin at '
                       f'{p.control_rate_hz:g} Hz: {worst.describe()} >= {report.bound:.4g} '

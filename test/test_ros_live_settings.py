@@ -57,7 +57,6 @@ def realtime_controller(tmp_path):
 @pytest.mark.parametrize('name, value, words', [
     ('nominal_mass_kg', '100.0', 'out of range'),          # the issue's 6.23 N: descriptor
     ('nominal_mass_kg', '0.2', 'factor 2'),                # the identified stage: 0.081 kg
-    ('nominal_mass_kg', '0.14', 'closed loop not stable'),  # 0.132 is the bound at 1 kHz
     ('nominal_stiffness_n_per_m', '1000000000.0', 'read-only'),   # shared: cannot diverge
     ('lambda_1_per_s', '1500.0', 'closed loop not stable'),  # 1404 is the bound at 1 kHz
     ('lambda_2_per_s2', '1000000000.0', 'Nyquist'),
@@ -201,6 +200,9 @@ FORCE_LAW = {'impedance_mass_kg', 'impedance_damping_n_s_per_m', 'eta_3_n', 'eta
 #: Gains and model fields that do not change one sample's output: they shape the envelope
 #: the closed loop is checked on.
 ENVELOPE = {'object_stiffness_min_n_per_m', 'object_stiffness_max_n_per_m'}
+#: The schedule acts once a stiffness estimate exists, which five samples do not give:
+#: test/test_stiffness.py::test_the_schedule_changes_the_force_law checks it.
+SCHEDULE = {'impedance_scheduling', 'impedance_design_stiffness_n_per_m'}
 
 
 def test_every_writable_controller_parameter_takes_effect(ctx):
@@ -211,7 +213,14 @@ def test_every_writable_controller_parameter_takes_effect(ctx):
     guard = {f.name for f in dataclasses.fields(GuardParams)}
     assert writable(node) <= fields | extras | guard, writable(node) - fields - extras - guard
     _guard_takes_effect(node, node.ctrl.guard)
-    for name in sorted(writable(node) & fields):
+    # the fixed law is too slow on the default softest object: refused alone, taken with a
+    # stiffer minimum
+    set_ok(node, object_stiffness_min_n_per_m=1000.0)
+    set_ok(node, impedance_scheduling=False)
+    assert node.ctrl.p.impedance_scheduling is False
+    set_ok(node, impedance_scheduling=True)
+    set_ok(node, object_stiffness_min_n_per_m=ControllerParams().object_stiffness_min_n_per_m)
+    for name in sorted(writable(node) & fields - {'impedance_scheduling'}):
         before = getattr(node.ctrl.p, name)
         new = changed(before)
         if name == 'f_f2p_n':
@@ -220,7 +229,7 @@ def test_every_writable_controller_parameter_takes_effect(ctx):
         effort_before = _effort(node.ctrl, force_mode)
         set_ok(node, **{name: new})
         assert getattr(node.ctrl.p, name) == new, name          # the law's own snapshot
-        if name in GAIN_FIELDS and name not in ENVELOPE:
+        if name in GAIN_FIELDS and name not in ENVELOPE | SCHEDULE:
             assert _effort(node.ctrl, force_mode) != effort_before, name
         set_ok(node, **{name: before})
     # the supervisor's thresholds follow the snapshot

@@ -189,8 +189,7 @@ def _bound(name, direction, rel=1e-6):
     return math.sqrt(inside * outside)
 
 
-NEAR_BOUND = [('nominal_mass_kg', 2.0),
-              ('nominal_stiffness_n_per_m', 0.5), ('nominal_stiffness_n_per_m', 2.0),
+NEAR_BOUND = [('nominal_stiffness_n_per_m', 0.5), ('nominal_stiffness_n_per_m', 2.0),
               ('nominal_damping_n_s_per_m', 0.5), ('nominal_damping_n_s_per_m', 2.0),
               ('lambda_1_per_s', 2.0), ('lambda_2_per_s2', 0.5), ('lambda_2_per_s2', 2.0),
               ('eta_1_n_s_per_m', 2.0), ('eta_2_n', 2.0), ('boundary_layer_1_m_per_s', 0.5),
@@ -250,13 +249,13 @@ def test_the_schedule_is_checked_on_estimates_a_factor_off():
 def test_static_ranges_and_the_exact_bounds():
     """Where the static ranges of validate() stand against the exact bounds of the default
     design: the rate-bound ones are wider (the closed loop decides); the nominal mass's
-    factor 2 is near the closed loop's own bound below (the schedule on the softest object
-    makes the closed loop the tighter one, at about 0.53 x)."""
+    factor 2 is the tighter one on both sides (the closed loop would take 0.036-0.176 kg:
+    the plausibility rule decides)."""
     w_n = math.pi * DEFAULT.control_rate_hz
     lo, hi = _bound('nominal_mass_kg', 0.5), _bound('nominal_mass_kg', 2.0)
     print(f'nominal mass bounds {lo:.4g} .. {hi:.4g} kg')
-    assert DEFAULT.stage_mass_kg / st.MODEL_FACTOR * 0.9 < lo < DEFAULT.nominal_mass_kg < hi \
-        < DEFAULT.stage_mass_kg * 2
+    assert lo < DEFAULT.stage_mass_kg / st.MODEL_FACTOR < DEFAULT.nominal_mass_kg \
+        < DEFAULT.stage_mass_kg * st.MODEL_FACTOR < hi
     lo, hi = _bound('nominal_stiffness_n_per_m', 0.5), _bound('nominal_stiffness_n_per_m', 2.0)
     assert DEFAULT.stage_stiffness_n_per_m / 2 < lo < hi < DEFAULT.stage_stiffness_n_per_m * 2
     assert _bound('lambda_1_per_s', 2.0) < w_n

@@ -140,3 +140,69 @@ def test_the_task_unloads_early_on_an_unreachable_force():
         ForceProfile(1.0, p.f_p2f_n, p.desired_force_n, p.contact_dwell_s,
                      p.loading_s).evaluate(1.3)[0] + 1e-12
     assert math.isfinite(task.force_segment.end_s)
+
+
+def _approach(ctrl, speed, k, contact_m, steps):
+    """An ideal approach along the task's Move: the tip where the reference says, the force
+    k * indentation past ``contact_m`` (no plant: the reference only)."""
+    move = Move(0.0, 100e-6, 200e-6, speed, 1.0, start_at_speed=True)
+    seg = ForceProfile(0.0, 0.015, 0.015)
+    rows = []
+    x = 100e-6
+    for i in range(steps):
+        t = i * DT
+        out = ctrl.step(t, x, max(k * (x - contact_m), 0.0), Phase.APPROACH, move, seg)
+        rows.append((t, out.x_ref_m, out.v_ref_m_per_s, ctrl.mode))
+        x = out.x_ref_m
+    return rows, move
+
+
+def test_the_guarded_approach_slows_from_the_touch_and_stays_c1():
+    p = ControllerParams()
+    ctrl = FPController(p)
+    ctrl.reset(100e-6)
+    k, contact = 20000.0, 110e-6
+    rows, move = _approach(ctrl, 100e-6, k, contact, 200)
+    t, x, v = (np.array([r[i] for r in rows]) for i in range(3))
+    mode = [r[3] for r in rows]
+    touch = contact + ctrl.touch_n / k
+    before = x < touch
+    # before the touch: the plan itself
+    for ti, xi in zip(t[before], x[before]):
+        assert xi == pytest.approx(move.evaluate(ti)[0], abs=1e-15)
+    # after it: the speed falls at contact_decel_m_per_s2 to contact_speed_m_per_s, and the
+    # reference stays C1 (its step from one sample to the next is its own velocity's)
+    slowed = v < 100e-6 - 1e-12
+    assert slowed.any() and mode[-1] is Mode.FORCE
+    dv = np.diff(v[: mode.index(Mode.FORCE)])
+    assert np.all(dv >= -p.contact_decel_m_per_s2 * DT * (1 + 1e-9))
+    assert np.min(v[: mode.index(Mode.FORCE)]) >= p.contact_speed_m_per_s - 1e-15
+    dx = np.diff(x[: mode.index(Mode.FORCE)])
+    np.testing.assert_allclose(dx, v[1: mode.index(Mode.FORCE)] * DT, atol=1e-15)
+
+
+def test_the_guarded_approach_is_off_at_zero_and_below_its_speed():
+    for speed, contact_speed in ((100e-6, 0.0), (20e-6, 20e-6)):
+        p = dataclasses.replace(ControllerParams(), contact_speed_m_per_s=contact_speed)
+        ctrl = FPController(p)
+        ctrl.reset(100e-6)
+        rows, move = _approach(ctrl, speed, 20000.0, 110e-6, 150)
+        for t, x, _, mode in rows:
+            if mode is Mode.POSITION:
+                assert x == pytest.approx(move.evaluate(t)[0], abs=1e-15)
+
+
+def test_the_schedule_changes_the_force_law():
+    """Once an estimate exists, the schedule and its design stiffness change the effort; the
+    fixed law (no schedule) does not depend on the design stiffness."""
+    def effort(**kw):
+        p = dataclasses.replace(ControllerParams(), **kw)
+        ctrl = FPController(p)
+        ctrl.reset(100e-6)
+        _contact(ctrl, 20000.0, 20e-6, 150, Phase.APPROACH)       # switched, k measured
+        return _contact(ctrl, 20000.0, 20e-6, 20, Phase.LOADING, fd_rate=1.0).effort_n
+    base = effort()
+    assert effort(impedance_design_stiffness_n_per_m=8000.0) != base
+    fixed = dict(impedance_scheduling=False, object_stiffness_min_n_per_m=1000.0)
+    assert effort(**fixed) != base
+    assert effort(**fixed) == effort(**fixed, impedance_design_stiffness_n_per_m=8000.0)
