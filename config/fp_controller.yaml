@@ -50,7 +50,6 @@ fp_controller:
     impedance_scheduling: true
     impedance_design_stiffness_n_per_m: 5000.0
     stiffness_window_s: 0.1
-    # Guarded approach: from the touch (two force samples above F_P2F / 3) to the switch, at
-    # most this speed (0: the paper's constant velocity up to the switch).
-    contact_speed_m_per_s: 20.0e-6
-    contact_decel_m_per_s2: 0.05
+    # The force that u adds to cancel the object's reaction, low-passed: unfiltered, it
+    # carries the sensor's noise into the stage's lightly damped resonance (0: unfiltered).
+    force_cancel_time_constant_s: 0.002

@@ -29,6 +29,28 @@ eq. 15 stays in (eq. 18 drops it). ``eta_4`` is the linear term that eq. 8 has a
 ``eta_1``; set it to 0 for the paper's form. On ``S_f = 0`` the stage obeys the target
 impedance ``M_c x'' + C_c x' = F_d - F_e`` exactly.
 
+Scheduled on the object (``impedance_scheduling``). With fixed ``M_c``, ``C_c`` the loop
+on ``S_f = 0`` with an object ``F_e = k_e x`` is ``M_c s^2 + C_c s + k_e``: its poles move with
+the object (53.6 and 746 rad/s on 5 kN/m, 4.9 rad/s on 500 N/m, a double pole at 400 rad/s
+on 20 kN/m). Weighting the force error by ``sigma = k_0 / k^`` (``k_0`` =
+``impedance_design_stiffness_n_per_m``, ``k^`` the online estimate, :mod:`.stiffness`) is the
+law with ``M_c k^/k_0`` and ``C_c k^/k_0``, so with ``k^ = k_e`` the force follows its
+reference with the design poles on any object; the integral takes ``sigma (F_e - F_d)``, so a
+new estimate changes ``S_f`` by nothing. The force rate is fed forward as the velocity it
+needs, ``v_ff = F_d' / k^``, so a ramp has no lag: ``I = M_c (x'' - v_ff') + C_c (x' -
+v_ff) + sigma (F_e - F_d)``, ``S_f = (x' - v_ff - x'_s) + (C_c/M_c)(x - x_s - int v_ff) +
+(1/M_c) int sigma (F_e - F_d)`` (``v_ff'`` is left out: ``M F_d''/k^`` is micro-newtons).
+``_force_terms`` is ``u_f`` with these terms. Before an estimate, ``k^ = k_0``.
+
+The cancellation's force is low-passed (``force_cancel_time_constant_s``, 2 ms). The ``F_e``
+that ``u_f`` adds, to cancel the object's reaction, carries the force sensor's noise (1.2 mN
+with 3.1 mN steps) unweighted into the effort. The stage is a lightly damped resonance
+(1.57 krad/s, damping ratio 0.1) that amplifies white effort noise about fivefold, and on a
+stiff object the jitter it makes is force: 0.25 mN RMS on 20 kN/m, which is most of its contact
+overshoot. Below the filter's 500 rad/s the cancellation is exact, and above it the
+sliding mode absorbs the difference as part of ``P``. The closed-loop check models the filter as
+a state.
+
 Switching (III.C, III.D): in force mode the desired position tracks the actual one (a
 critically damped tracker of time constant ``track_time_constant_s`` that starts from the
 position reference at the switch, so the reference never jumps) and the position integral is
@@ -171,8 +193,7 @@ class ControllerParams:
     impedance_scheduling: bool = True
     impedance_design_stiffness_n_per_m: float = 5000.0
     stiffness_window_s: float = 0.1
-    contact_speed_m_per_s: float = 20e-6
-    contact_decel_m_per_s2: float = 0.05
+    force_cancel_time_constant_s: float = 0.002
 
     def validate(self) -> None:
         """Raise :class:`ConfigError` naming the first inconsistent field."""
@@ -183,12 +204,11 @@ class ControllerParams:
                     'observer_alpha_2', 'f_p2f_n', 'f_f2p_n', 'spline_duration_s',
                     'track_time_constant_s', 'force_limit_n', 'safety_retract_m',
                     'safety_retract_speed_m_per_s', 'stage_unresponsive_s',
-                    'impedance_design_stiffness_n_per_m', 'stiffness_window_s',
-                    'contact_decel_m_per_s2']
+                    'impedance_design_stiffness_n_per_m', 'stiffness_window_s']
         for name in positive:
             check_range(name, getattr(self, name), 0.0, low_open=True)
         for name in ('nominal_damping_n_s_per_m', 'eta_1_n_s_per_m', 'eta_2_n', 'eta_3_n',
-                     'eta_4_n_s_per_m', 'contact_speed_m_per_s'):
+                     'eta_4_n_s_per_m', 'force_cancel_time_constant_s'):
             check_range(name, getattr(self, name), 0.0)
         if self.debounce_samples < 1:
             raise ConfigError('debounce_samples', f'must be >= 1, got {self.debounce_samples}')
@@ -398,6 +418,7 @@ class FPController:
         self.force_reachable_n = math.nan
         self.unreachable_s = 0.0
         self._phase_prev: Phase | None = None
+        self.f_cancel: float | None = None       # the low-passed force of the cancellation
         self._touches = 0
         self._guarded: list[float] | None = None   # [x, v] of the guarded approach
         self._guard_seg = None
@@ -477,7 +498,8 @@ class FPController:
     def _force_terms(self, y: float, v_hat: float, f: float, fd: float) -> float:
         p = self.p
         ratio = p.nominal_mass_kg / p.impedance_mass_kg
-        return (p.nominal_damping_n_s_per_m * v_hat + p.nominal_stiffness_n_per_m * y + f
+        return (p.nominal_damping_n_s_per_m * v_hat + p.nominal_stiffness_n_per_m * y
+                + self.f_cancel
                 - ratio * (p.impedance_damping_n_s_per_m * (v_hat - self.v_ff)
                            + (f - fd) * self.schedule))
 
@@ -529,27 +551,25 @@ class FPController:
         self.schedule = 1.0
 
     def _guard_contact(self, phase: Phase, segment, force_n: float, dt: float) -> None:
-        """The guarded approach: from the touch (two samples in a row above
-        :attr:`touch_n`) to the switch, the approach goes on at no more than
-        ``contact_speed_m_per_s``, reached at ``contact_decel_m_per_s2`` from the planned
-        reference, which stays C1. Why: the force rises ``k v T`` a sample at the speed ``v``;
-        on a 20 kN/m object at 100 um/s that is 2 mN, more than the 7.9 % of F_P2F that the
-        contact overshoot may reach, whatever the law does after the switch. 0 turns it off
-        (the paper's constant velocity up to the switch).
+        """The guarded approach of a :class:`.Move` with a contact speed: from the touch (two
+        samples in a row above :attr:`touch_n`) to the switch, the approach goes on at no more
+        than the move's ``contact_speed_m_per_s``, reached at its ``contact_decel_m_per_s2``
+        from the planned reference, which stays C1. Why: the force rises ``k v T`` a sample at
+        the speed ``v``; on a 20 kN/m object at 100 um/s that is 2 mN, more than the 7.9 % of
+        F_P2F that the contact overshoot may reach, whatever the law does after the switch.
         """
-        p = self.p
         if phase is not Phase.APPROACH or self.supervisor.mode is not Mode.POSITION \
-                or p.contact_speed_m_per_s <= 0.0 or not isinstance(segment, Move) \
+                or not isinstance(segment, Move) or segment.contact_speed_m_per_s <= 0.0 \
                 or self.tripped or (self._guarded is not None and segment is not self._guard_seg):
             self._guarded = None                 # another plan, or no approach: it decides
             return
         if self._guarded is None:
             self._touches = self._touches + 1 if force_n > self.touch_n else 0
-            if self._touches < 2 or self.v_ref <= p.contact_speed_m_per_s:
+            if self._touches < 2 or self.v_ref <= segment.contact_speed_m_per_s:
                 return
             self._guarded, self._guard_seg = [self.x_ref, self.v_ref], segment
         g = self._guarded
-        g[1] = max(g[1] - p.contact_decel_m_per_s2 * dt, p.contact_speed_m_per_s)
+        g[1] = max(g[1] - segment.contact_decel_m_per_s2 * dt, segment.contact_speed_m_per_s)
         g[0] = min(g[0] + g[1] * dt, max(segment.end_m, g[0]))
 
     def _adopt(self, k: float) -> None:
@@ -676,6 +696,9 @@ class FPController:
         if phase is Phase.APPROACH and self._phase_prev is not Phase.APPROACH:
             self._new_contact()
         self._phase_prev = phase
+        tau = p.force_cancel_time_constant_s           # the cancellation's force: low-passed
+        self.f_cancel = force_n if self.f_cancel is None or tau <= 0.0 else \
+            self.f_cancel + dt / (tau + dt) * (force_n - self.f_cancel)
         self._estimate(position_m, force_n, phase, fd_rate, dt)
         self._guard_contact(phase, position_segment, force_n, dt)
         switched = self.supervisor.update(phase, force_n)
@@ -823,6 +846,6 @@ class FPController:
             return self.x_ref, 0.0, 0.0
         if self._guarded is not None and segment is self._guard_seg:
             x, v = self._guarded
-            return x, v, (-self.p.contact_decel_m_per_s2 if v > self.p.contact_speed_m_per_s
+            return x, v, (-segment.contact_decel_m_per_s2 if v > segment.contact_speed_m_per_s
                           else 0.0)
         return segment.evaluate(t)

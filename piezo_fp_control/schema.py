@@ -147,6 +147,10 @@ _DOCS: dict[str, tuple[str, float | None, float | None]] = {
                               "paper's constant velocity up to the switch", 0.0, 1e-3),
     'contact_decel_m_per_s2': ('guarded approach: the deceleration from the planned approach '
                                'speed to contact_speed_m_per_s', 0.0, 100.0),
+    'force_cancel_time_constant_s': ('force law: time constant of the low-pass on the measured '
+                                     "force with which u cancels the object's reaction (the "
+                                     "stage's resonance amplifies the sensor noise it "
+                                     'carries); 0: unfiltered', 0.0, 1.0),
     'stiffness_window_s': ('time constant of the online stiffness estimate (exponentially '
                            'weighted least-squares slope of force against position)',
                            0.0, 10.0),

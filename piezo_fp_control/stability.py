@@ -94,7 +94,8 @@ GAIN_FIELDS = ('nominal_mass_kg', 'nominal_damping_n_s_per_m', 'nominal_stiffnes
                'observer_alpha_1', 'observer_alpha_2', 'stage_mass_kg',
                'stage_damping_n_s_per_m', 'stage_stiffness_n_per_m',
                'object_stiffness_min_n_per_m', 'object_stiffness_max_n_per_m',
-               'impedance_scheduling', 'impedance_design_stiffness_n_per_m')
+               'impedance_scheduling', 'impedance_design_stiffness_n_per_m',
+               'force_cancel_time_constant_s')
 
 
 def radius_bound(control_rate_hz: float) -> float:
@@ -216,20 +217,25 @@ def discretize(mass_kg: float, damping_n_s_per_m: float, stiffness_n_per_m: floa
 
 
 def _closed_loop(p: Any, phi: np.ndarray, g_prev: np.ndarray, g_new: np.ndarray,
-                 law: np.ndarray, integrand: np.ndarray) -> np.ndarray:
+                 law: np.ndarray, integrand: np.ndarray,
+                 filtered: tuple[float, np.ndarray] | None = None) -> np.ndarray:
     """Assemble ``A`` from the plant's discretisation, the law ``u_k = law . s_k`` and the
     integrand of the law's integral (``int_{k+1} = int_k + T integrand . [x, x']_{k+1}``).
+
+    ``filtered`` (the force law's cancellation filter): (``alpha``, ``c``): a seventh state
+    ``fc_{k+1} = (1 - alpha) fc_k + alpha c . [x, x']_{k+1}`` (``law`` has 7 entries then).
     """
     dt = 1.0 / p.control_rate_hz
     g1 = p.observer_alpha_1 * dt / p.observer_epsilon_s           # HighGainObserver's gains
     g2 = p.observer_alpha_2 * (dt / p.observer_epsilon_s) ** 2 / dt
-    a = np.zeros((6, 6))
-    plant = np.zeros((2, 6))
+    n = 6 if filtered is None else 7
+    a = np.zeros((n, n))
+    plant = np.zeros((2, n))
     plant[:, :2] = phi
     plant[:, 5] = g_prev
     plant += np.outer(g_new, law)
     a[:2] = plant
-    predicted = np.zeros(6)
+    predicted = np.zeros(n)
     predicted[2], predicted[3] = 1.0, dt                 # x^ + T v^
     residual = plant[0] - predicted                      # y_{k+1} - prediction
     a[2] = predicted + g1 * residual
@@ -238,6 +244,10 @@ def _closed_loop(p: Any, phi: np.ndarray, g_prev: np.ndarray, g_new: np.ndarray,
     a[4] = dt * (integrand @ plant)
     a[4, 4] += 1.0
     a[5] = law
+    if filtered is not None:
+        alpha, c = filtered
+        a[6] = alpha * (c @ plant)
+        a[6, 6] += 1.0 - alpha
     return a
 
 
@@ -271,11 +281,18 @@ def force_loop_matrix(p: Any, plant: PlantModel, object_stiffness_n_per_m: float
     ``sigma = 1``), ``sigma = impedance_design_stiffness / scheduled``::
 
         S_f = v^ + (C_c / M_c) y + int_f / M_c,     int_f += sigma F_e T
-        u   = C v^ + K y + F_e - (M / M_c)(C_c v^ + sigma F_e) - (eta_3 / eps_2 + eta_4) S_f
+        u   = C v^ + K y + F_c - (M / M_c)(C_c v^ + sigma F_e) - (eta_3 / eps_2 + eta_4) S_f
+        F_c += alpha (F_e - F_c),   alpha = T / (force_cancel_time_constant_s + T)
+
+    (``F_c``: the cancellation's low-passed force, the state ``s[6]``; ``alpha = 1``, no
+    filter, makes it ``F_e`` and adds an eigenvalue 0.)
     """
     sigma = 1.0 if scheduled_n_per_m is None else \
         p.impedance_design_stiffness_n_per_m / scheduled_n_per_m
     ke, ce = object_stiffness_n_per_m, object_damping_n_s_per_m
+    tau = getattr(p, 'force_cancel_time_constant_s', 0.0)
+    dt = 1.0 / p.control_rate_hz
+    alpha = dt / (tau + dt)                              # FPController's cancellation filter
     phi, g_prev, g_new = discretize(plant.mass_kg, plant.damping_n_s_per_m + ce,
                                     plant.stiffness_n_per_m + ke, plant.input_gain,
                                     1.0 / p.control_rate_hz, delay_fraction)
@@ -283,12 +300,14 @@ def force_loop_matrix(p: Any, plant: PlantModel, object_stiffness_n_per_m: float
     mc, cc = p.impedance_mass_kg, p.impedance_damping_n_s_per_m
     ratio = m / mc
     gain = p.eta_3_n / p.boundary_layer_2_m_per_s + p.eta_4_n_s_per_m
-    law = np.zeros(6)
-    law[0] = k + (1.0 - ratio * sigma) * ke - gain * cc / mc
-    law[1] = (1.0 - ratio * sigma) * ce               # the sensor sees c_e x' of the truth
+    law = np.zeros(7)
+    law[0] = k - ratio * sigma * ke - gain * cc / mc
+    law[1] = -ratio * sigma * ce                      # the sensor sees c_e x' of the truth
     law[3] = c - ratio * cc - gain
     law[4] = -gain / mc
-    return _closed_loop(p, phi, g_prev, g_new, law, sigma * np.array([ke, ce]))
+    law[6] = 1.0                                      # the (filtered) cancellation of F_e
+    return _closed_loop(p, phi, g_prev, g_new, law, sigma * np.array([ke, ce]),
+                        (alpha, np.array([ke, ce])))
 
 
 def spectral_radius(a: np.ndarray) -> float:
@@ -393,7 +412,8 @@ def _analyse(p: Any) -> StabilityReport:
                 cases.append(('force before the estimate', plant.name, d, ke,
                               p.impedance_design_stiffness_n_per_m))
                 matrices.append(force_loop_matrix(p, plant, ke, 0.0, d))
-    stack = np.array(matrices)
+    n = max(a.shape[0] for a in matrices)               # the force loop's filter state: the
+    stack = np.array([np.pad(a, (0, n - a.shape[0])) for a in matrices])   # rest get a 0
     if np.all(np.isfinite(stack)):
         radii = np.max(np.abs(np.linalg.eigvals(stack)), axis=1)
     else:

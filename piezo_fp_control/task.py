@@ -51,6 +51,8 @@ class TaskParams:
     approach_speed_m_per_s: float = 20e-6
     approach_accel_m_per_s2: float = 1e-3
     approach_max_distance_m: float = 100e-6
+    contact_speed_m_per_s: float = 20e-6
+    contact_decel_m_per_s2: float = 0.05
     contact_dwell_s: float = 0.1
     loading_s: float = 1.5
     desired_force_n: float = 0.150
@@ -72,9 +74,12 @@ class TaskParams:
                      'unloading_s', 'retract_speed_m_per_s', 'retract_accel_m_per_s2',
                      'unload_timeout_s', 'loop_pause_timeout_s', 'force_unreachable_s'):
             check_range(name, getattr(self, name), 0.0, low_open=True)
-        for name in ('start_delay_s', 'settle_s', 'contact_dwell_s', 'final_settle_s'):
+        for name in ('start_delay_s', 'settle_s', 'contact_dwell_s', 'final_settle_s',
+                     'contact_speed_m_per_s', 'contact_decel_m_per_s2'):
             check_range(name, getattr(self, name), 0.0)
         check_range('approach_speed_m_per_s', self.approach_speed_m_per_s, high=1e-3)
+        if self.contact_speed_m_per_s > 0.0 and self.contact_decel_m_per_s2 <= 0.0:
+            raise ConfigError('contact_decel_m_per_s2', 'must be > 0 with a contact speed')
         check_range('desired_force_n', self.desired_force_n, high=17.0)
         check_range('unload_target_n', self.unload_target_n, 0.0, self.desired_force_n)
         if self.desired_force_n <= self.f_p2f_n:
@@ -116,10 +121,18 @@ class CellTask:
         self.outcome = self._reason = self._paused_at = None
         self.faults_seen: list[str] = []
         self._enter(Phase.APPROACH, t)
-        self.position_segment = Move(t + p.settle_s, position_m,
-                                     position_m + p.approach_max_distance_m,
-                                     p.approach_speed_m_per_s, p.approach_accel_m_per_s2)
+        self.position_segment = self._approach_move(t + p.settle_s, position_m)
         self.force_segment = ForceProfile(t, p.f_p2f_n, p.f_p2f_n)
+
+    def _approach_move(self, t0: float, position_m: float) -> Move:
+        """The approach from ``position_m`` to the start plus ``approach_max_distance_m``,
+        guarded from the touch on at ``contact_speed_m_per_s`` (0: not guarded).
+        """
+        p = self.p
+        return Move(t0, position_m, self.start_m + p.approach_max_distance_m,
+                    p.approach_speed_m_per_s, p.approach_accel_m_per_s2,
+                    contact_speed_m_per_s=p.contact_speed_m_per_s,
+                    contact_decel_m_per_s2=p.contact_decel_m_per_s2)
 
     def _enter(self, phase: Phase, t: float) -> None:
         self.phase = phase
@@ -164,7 +177,7 @@ class CellTask:
                     self._abort(t, self.position_segment.position_m,
                                 f'loop degraded for more than {p.loop_pause_timeout_s:g} s '
                                 'in the approach')
-            elif t >= self.position_segment.t0_s + self.position_segment.duration_s:
+            elif t >= self.position_segment.deadline_s:
                 self._abort(t, self.position_segment.end_m,
                             'no contact within approach_max_distance_m')
         elif ph in (Phase.LOADING, Phase.HOLD) and drive_limited is not None and \
@@ -251,9 +264,7 @@ class CellTask:
                 self._plan_retraction()
         elif state == 'closed' and ph is Phase.APPROACH and self._paused_at is not None:
             self._paused_at = None
-            end = self.start_m + p.approach_max_distance_m
-            self.position_segment = Move(t, position_m, end, p.approach_speed_m_per_s,
-                                         p.approach_accel_m_per_s2)
+            self.position_segment = self._approach_move(t, position_m)
 
     def note_fault(self, what: str) -> None:
         """A fault that the safety layer absorbed (a sample dropped, a command refused or

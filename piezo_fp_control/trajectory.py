@@ -31,6 +31,11 @@ class Move:
 
     Starts at time ``t0_s``, at rest (``start_at_speed=False``: accelerates at
     ``accel_m_per_s2``) or already at speed; always decelerates to rest at ``end_m``.
+
+    ``contact_speed_m_per_s`` > 0 makes it a guarded approach: from the touch on, the
+    controller goes on at no more than that speed, reached at ``contact_decel_m_per_s2``
+    (:meth:`.FPController._guard_contact`); :attr:`deadline_s` is then when the move ends at
+    the latest.
     """
 
     t0_s: float
@@ -39,6 +44,8 @@ class Move:
     speed_m_per_s: float
     accel_m_per_s2: float
     start_at_speed: bool = False
+    contact_speed_m_per_s: float = 0.0
+    contact_decel_m_per_s2: float = 0.0
 
     def __post_init__(self) -> None:
         if not (self.speed_m_per_s > 0 and self.accel_m_per_s2 > 0):
@@ -69,6 +76,18 @@ class Move:
         """Time from ``t0_s`` to arrival."""
         _, t_acc, t_cru, t_dec, _ = self._shape
         return t_acc + t_cru + t_dec
+
+    @property
+    def deadline_s(self) -> float:
+        """When the move has arrived at the latest: at ``t0_s + duration_s``, or, guarded
+        at a lower contact speed, as if all of it went at that speed (a bound: the guard may
+        start anywhere).
+        """
+        end = self.t0_s + self.duration_s
+        v_c = self.contact_speed_m_per_s
+        if v_c <= 0.0 or v_c >= self.speed_m_per_s:
+            return end
+        return end + abs(self.end_m - self.start_m) / v_c
 
     def evaluate(self, t: float) -> tuple[float, float, float]:
         """(position m, velocity m/s, acceleration m/s^2) at time ``t``."""

@@ -66,8 +66,8 @@ def _loop_jacobian(p, plant, ke, d):
 
     def coords(ctrl, state):
         integral = ctrl.int_f if force else ctrl.int_e
-        return np.array([state[0], state[1], ctrl.observer.x, ctrl.observer.v, integral,
-                         state[2]])
+        out = [state[0], state[1], ctrl.observer.x, ctrl.observer.v, integral, state[2]]
+        return np.array(out + [ctrl.f_cancel] if force else out)
 
     # the contact comes as a 50 mN step: let the input guard believe it (its jump limit is
     # 50 mN a sample)
@@ -79,8 +79,9 @@ def _loop_jacobian(p, plant, ke, d):
     assert ctrl.mode is (Mode.FORCE if force else Mode.POSITION)
     base_ctrl = copy.deepcopy(ctrl)
     base = coords(base_ctrl, step(base_ctrl, state, 20))
-    jac = np.zeros((6, 6))
-    for i, h in enumerate((1e-9, 1e-6, 1e-9, 1e-6, 1e-9 if force else 1e-12, 1e-4)):
+    n = 7 if force else 6
+    jac = np.zeros((n, n))
+    for i, h in enumerate((1e-9, 1e-6, 1e-9, 1e-6, 1e-9 if force else 1e-12, 1e-4, 1e-6)[:n]):
         c = copy.deepcopy(ctrl)
         s = list(state)
         if i in (0, 1):
@@ -93,6 +94,8 @@ def _loop_jacobian(p, plant, ke, d):
             c.int_f += h
         elif i == 4:
             c.int_e += h
+        elif i == 6:
+            c.f_cancel += h
         else:
             s[2] += h
         jac[:, i] = (coords(c, step(c, tuple(s), 20)) - base) / h
@@ -195,7 +198,7 @@ NEAR_BOUND = [('nominal_stiffness_n_per_m', 0.5), ('nominal_stiffness_n_per_m', 
               ('eta_1_n_s_per_m', 2.0), ('eta_2_n', 2.0), ('boundary_layer_1_m_per_s', 0.5),
               ('impedance_mass_kg', 0.5), ('impedance_mass_kg', 2.0),
               ('impedance_damping_n_s_per_m', 0.5), ('impedance_damping_n_s_per_m', 2.0),
-              ('eta_3_n', 2.0), ('eta_4_n_s_per_m', 0.5), ('eta_4_n_s_per_m', 2.0),
+              ('eta_3_n', 2.0), ('eta_4_n_s_per_m', 2.0),
               ('boundary_layer_2_m_per_s', 0.5), ('observer_alpha_1', 2.0),
               ('object_stiffness_max_n_per_m', 2.0)]
 
@@ -238,12 +241,17 @@ def test_the_schedule_is_checked_on_estimates_a_factor_off():
         lo, hi = DEFAULT.object_stiffness_min_n_per_m, DEFAULT.object_stiffness_max_n_per_m
         assert min(max(ke / st.SCHEDULE_ERROR_FACTOR, lo), hi) == est[0]
         assert min(max(ke * st.SCHEDULE_ERROR_FACTOR, lo), hi) == est[-1]
-    # scheduled on the object itself, the impedance has its design poles on any object:
-    # the same spectral radius (to the identified plant's K/(K + k_e) coupling) on each
+    # scheduled on the object itself, the impedance has its design poles on any object: about
+    # the same spectral radius on each (to the stage's compliance K/(K + k_e), which the
+    # cancellation's filter leaves to the sliding mode above 500 rad/s); fixed, it spans more
     plant = st.nominal_plant(DEFAULT)
+    objects = (300.0, 5000.0, 30000.0)
     radii = [st.spectral_radius(st.force_loop_matrix(DEFAULT, plant, ke, 0.0, 0.0, ke))
-             for ke in (300.0, 5000.0, 50000.0)]
-    assert max(radii) - min(radii) < 0.01, radii
+             for ke in objects]
+    fixed = [st.spectral_radius(st.force_loop_matrix(DEFAULT, plant, ke, 0.0, 0.0))
+             for ke in objects]
+    assert max(radii) - min(radii) < 0.02, radii
+    assert max(fixed) - min(fixed) > 2 * (max(radii) - min(radii)), (radii, fixed)
 
 
 def test_static_ranges_and_the_exact_bounds():

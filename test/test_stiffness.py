@@ -142,10 +142,11 @@ def test_the_task_unloads_early_on_an_unreachable_force():
     assert math.isfinite(task.force_segment.end_s)
 
 
-def _approach(ctrl, speed, k, contact_m, steps):
+def _approach(ctrl, speed, k, contact_m, steps, contact_speed=20e-6, decel=0.05):
     """An ideal approach along the task's Move: the tip where the reference says, the force
     k * indentation past ``contact_m`` (no plant: the reference only)."""
-    move = Move(0.0, 100e-6, 200e-6, speed, 1.0, start_at_speed=True)
+    move = Move(0.0, 100e-6, 200e-6, speed, 1.0, start_at_speed=True,
+                contact_speed_m_per_s=contact_speed, contact_decel_m_per_s2=decel)
     seg = ForceProfile(0.0, 0.015, 0.015)
     rows = []
     x = 100e-6
@@ -158,8 +159,7 @@ def _approach(ctrl, speed, k, contact_m, steps):
 
 
 def test_the_guarded_approach_slows_from_the_touch_and_stays_c1():
-    p = ControllerParams()
-    ctrl = FPController(p)
+    ctrl = FPController(ControllerParams())
     ctrl.reset(100e-6)
     k, contact = 20000.0, 110e-6
     rows, move = _approach(ctrl, 100e-6, k, contact, 200)
@@ -175,18 +175,17 @@ def test_the_guarded_approach_slows_from_the_touch_and_stays_c1():
     slowed = v < 100e-6 - 1e-12
     assert slowed.any() and mode[-1] is Mode.FORCE
     dv = np.diff(v[: mode.index(Mode.FORCE)])
-    assert np.all(dv >= -p.contact_decel_m_per_s2 * DT * (1 + 1e-9))
-    assert np.min(v[: mode.index(Mode.FORCE)]) >= p.contact_speed_m_per_s - 1e-15
+    assert np.all(dv >= -move.contact_decel_m_per_s2 * DT * (1 + 1e-9))
+    assert np.min(v[: mode.index(Mode.FORCE)]) >= move.contact_speed_m_per_s - 1e-15
     dx = np.diff(x[: mode.index(Mode.FORCE)])
     np.testing.assert_allclose(dx, v[1: mode.index(Mode.FORCE)] * DT, atol=1e-15)
 
 
 def test_the_guarded_approach_is_off_at_zero_and_below_its_speed():
     for speed, contact_speed in ((100e-6, 0.0), (20e-6, 20e-6)):
-        p = dataclasses.replace(ControllerParams(), contact_speed_m_per_s=contact_speed)
-        ctrl = FPController(p)
+        ctrl = FPController(ControllerParams())
         ctrl.reset(100e-6)
-        rows, move = _approach(ctrl, speed, 20000.0, 110e-6, 150)
+        rows, move = _approach(ctrl, speed, 20000.0, 110e-6, 150, contact_speed)
         for t, x, _, mode in rows:
             if mode is Mode.POSITION:
                 assert x == pytest.approx(move.evaluate(t)[0], abs=1e-15)
@@ -206,3 +205,22 @@ def test_the_schedule_changes_the_force_law():
     fixed = dict(impedance_scheduling=False, object_stiffness_min_n_per_m=1000.0)
     assert effort(**fixed) != base
     assert effort(**fixed) == effort(**fixed, impedance_design_stiffness_n_per_m=8000.0)
+
+
+def test_the_task_plans_the_guard_and_waits_for_it():
+    """The approach carries the contact speed; without contact it gives up at the latest as if
+    all of it went at that speed (the guard may start anywhere), and at once unguarded."""
+    for contact_speed in (20e-6, 0.0):
+        p = dataclasses.replace(TaskParams(), approach_speed_m_per_s=100e-6,
+                                contact_speed_m_per_s=contact_speed)
+        task = CellTask(p)
+        task.start(0.0, 0.0)
+        move = task.position_segment
+        assert move.contact_speed_m_per_s == contact_speed
+        plain = move.t0_s + move.duration_s
+        assert move.deadline_s == pytest.approx(
+            plain + (p.approach_max_distance_m / contact_speed if contact_speed else 0.0))
+        task.step(plain + 1e-3, Mode.POSITION)
+        assert (task.phase is Phase.APPROACH) == bool(contact_speed)
+        task.step(move.deadline_s + 1e-3, Mode.POSITION)
+        assert task.phase is Phase.ABORT and 'no contact' in task.reason

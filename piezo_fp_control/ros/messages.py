@@ -34,7 +34,7 @@ STATE_NAMES = list(_STATE_NAMES)
 
 _KINDS = {
     'move': (Move, ['t0_s', 'start_m', 'end_m', 'speed_m_per_s', 'accel_m_per_s2',
-                    'start_at_speed']),
+                    'start_at_speed', 'contact_speed_m_per_s', 'contact_decel_m_per_s2']),
     'hold': (HoldPosition, ['position_m']),
     'retract_plan': (RetractPlan, ['end_m', 'speed_m_per_s', 'accel_m_per_s2']),
     'force_profile': (ForceProfile, ['t0_s', 'f0_n', 'f1_n', 'dwell_s', 'ramp_s']),
