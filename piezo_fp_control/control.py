@@ -42,14 +42,19 @@ v_ff) + sigma (F_e - F_d)``, ``S_f = (x' - v_ff - x'_s) + (C_c/M_c)(x - x_s - in
 (1/M_c) int sigma (F_e - F_d)`` (``v_ff'`` is left out: ``M F_d''/k^`` is micro-newtons).
 ``_force_terms`` is ``u_f`` with these terms. Before an estimate, ``k^ = k_0``.
 
-The cancellation's force is low-passed (``force_cancel_time_constant_s``, 2 ms). The ``F_e``
-that ``u_f`` adds, to cancel the object's reaction, carries the force sensor's noise (1.2 mN
-with 3.1 mN steps) unweighted into the effort. The stage is a lightly damped resonance
-(1.57 krad/s, damping ratio 0.1) that amplifies white effort noise about fivefold, and on a
-stiff object the jitter it makes is force: 0.25 mN RMS on 20 kN/m, which is most of its contact
-overshoot. Below the filter's 500 rad/s the cancellation is exact, and above it the
-sliding mode absorbs the difference as part of ``P``. The closed-loop check models the filter as
-a state.
+The force that ``u_f`` uses directly is low-passed (``force_cancel_time_constant_s``, 2 ms):
+both the ``F_e`` that cancels the object's reaction and the impedance's
+``(M/M_c) sigma (F_e - F_d)``; the integral in ``S_f`` keeps the raw force, so nothing is
+biased. Why: these terms carry the force sensor's noise (1.2 mN with 3.1 mN steps) straight
+into the effort, with the weight ``1 - (M/M_c) sigma``. The stage is a lightly damped
+resonance (1.57 krad/s, damping ratio 0.1) that amplifies white effort noise about fivefold.
+- On a stiff object (sigma small) the jitter this makes is force: 0.25 mN RMS on 20 kN/m, which
+  is most of its contact overshoot (10.7 % unfiltered, 1.6 % filtered, seed 1).
+- On a soft one (sigma large) it is position: tenths of a um, which the tracker lags at the
+  F2P switch.
+
+Below the filter's 500 rad/s, ``u_f`` is the law above; above it, the sliding mode absorbs the
+difference as part of ``P``. The closed-loop check models the filter as a state.
 
 Switching (III.C, III.D): in force mode the desired position tracks the actual one (a
 critically damped tracker of time constant ``track_time_constant_s`` that starts from the
@@ -501,7 +506,7 @@ class FPController:
         return (p.nominal_damping_n_s_per_m * v_hat + p.nominal_stiffness_n_per_m * y
                 + self.f_cancel
                 - ratio * (p.impedance_damping_n_s_per_m * (v_hat - self.v_ff)
-                           + (f - fd) * self.schedule))
+                           + (self.f_cancel - fd) * self.schedule))
 
     def _s_f(self, y: float, v_hat: float) -> float:
         p = self.p

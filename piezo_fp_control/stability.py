@@ -301,11 +301,11 @@ def force_loop_matrix(p: Any, plant: PlantModel, object_stiffness_n_per_m: float
     ratio = m / mc
     gain = p.eta_3_n / p.boundary_layer_2_m_per_s + p.eta_4_n_s_per_m
     law = np.zeros(7)
-    law[0] = k - ratio * sigma * ke - gain * cc / mc
-    law[1] = -ratio * sigma * ce                      # the sensor sees c_e x' of the truth
+    law[0] = k - gain * cc / mc
+    law[1] = 0.0
     law[3] = c - ratio * cc - gain
     law[4] = -gain / mc
-    law[6] = 1.0                                      # the (filtered) cancellation of F_e
+    law[6] = 1.0 - ratio * sigma
     return _closed_loop(p, phi, g_prev, g_new, law, sigma * np.array([ke, ce]),
                         (alpha, np.array([ke, ce])))
 
