@@ -526,7 +526,7 @@ class FPController:
                   dt: float) -> None:
         """Feed the stiffness estimator (see :mod:`.stiffness` for where, and why there)."""
         est = self.estimator
-        touching = force_n > self.touch_n
+        touching = force_n > self.p.f_p2f_n / 3.0          # touch_n, inlined: every sample
         if self.supervisor.mode is Mode.POSITION:
             if phase is Phase.APPROACH and touching:
                 self._approach_k = est.update(position_m, force_n, dt) or self._approach_k
@@ -704,8 +704,10 @@ class FPController:
         tau = p.force_cancel_time_constant_s           # the cancellation's force: low-passed
         self.f_cancel = force_n if self.f_cancel is None or tau <= 0.0 else \
             self.f_cancel + dt / (tau + dt) * (force_n - self.f_cancel)
-        self._estimate(position_m, force_n, phase, fd_rate, dt)
-        self._guard_contact(phase, position_segment, force_n, dt)
+        if phase is Phase.APPROACH or phase is Phase.LOADING:     # (a call a sample saved)
+            self._estimate(position_m, force_n, phase, fd_rate, dt)
+        if phase is Phase.APPROACH or self._guarded is not None:
+            self._guard_contact(phase, position_segment, force_n, dt)
         switched = self.supervisor.update(phase, force_n)
         mode = self.supervisor.mode
         s_p = s_f = 0.0
@@ -775,7 +777,9 @@ class FPController:
             s_p = ed + p.lambda_1_per_s * e + p.lambda_2_per_s2 * self.int_e
             u = base + self._robust_p(s_p)
             self.x_ref, self.v_ref = xd, vd
-        self._reachable(position_m, force_n, phase, force_segment, fd, dt)
+        if phase is Phase.LOADING or self.unreachable_s or self.force_reachable_n \
+                == self.force_reachable_n:                 # (not NaN: set in the loading)
+            self._reachable(position_m, force_n, phase, force_segment, fd, dt)
         self.last_u = u
         out = ControlOutput(u, mode, switched, self.x_ref, self.v_ref, fd, s_p, s_f,
                             self.drive_limited_s,

@@ -43,6 +43,7 @@ class StiffnessEstimator:
         self.window_s = window_s
         self.rel_error_max = rel_error_max
         self.min_samples = min_samples
+        self._decay = (None, 0.0)              # (dt, exp(-dt / window)) of the last sample
         self.reset()
 
     def reset(self) -> None:
@@ -53,6 +54,8 @@ class StiffnessEstimator:
 
     def clear(self) -> None:
         """Start a new window (the accepted estimate is kept)."""
+        if getattr(self, '_x0', 0.0) is None:
+            return                              # already clear (called at every free sample)
         self._x0 = self._f0 = None
         self._w = self._w2 = self._sx = self._sf = self._sxx = self._sxf = self._sff = 0.0
 
@@ -62,7 +65,10 @@ class StiffnessEstimator:
         """
         if self._x0 is None:
             self._x0, self._f0 = x_m, f_n
-        a = math.exp(-dt_s / self.window_s)
+        key, a = self._decay
+        if key != (dt_s, self.window_s):
+            a = math.exp(-dt_s / self.window_s)
+            self._decay = ((dt_s, self.window_s), a)
         x, f = x_m - self._x0, f_n - self._f0
         self._w = a * self._w + 1.0
         self._w2 = a * a * self._w2 + 1.0
