@@ -444,3 +444,32 @@ def test_the_shared_stiffness_is_read_only_in_both_nodes(ctx, identified):
         res = node.set_parameters([Parameter('nominal_stiffness_n_per_m', value=2e5)])[0]
         assert not res.successful and 'read-only' in res.reason
 
+
+
+def test_the_task_node_ends_the_loading_on_the_controllers_reach(ctx):
+    """The controller's stiffness estimate and reachability reach the sequencer in its state
+    message (``stiffness_est``, ``force_reachable``, ``unreachable_s``): an unreachable F_d
+    ends the loading early over DDS as in-process, naming the measured stiffness."""
+    from sensor_msgs.msg import JointState
+    from piezo_fp_control.ros.messages import STATE_NAMES, to_stamp
+    from piezo_fp_control.ros.task_node import CellTaskNode
+    node = make(ctx, CellTaskNode)
+    node.loop_closed_at, node.home = 0.0, 100e-6
+    node.task.start(0.0, 100e-6)
+    node.task.step(1.0, Mode.FORCE, 1.0, 130e-6)
+    assert node.task.phase is Phase.LOADING
+
+    def state(t, **values):
+        row = dict.fromkeys(STATE_NAMES, 0.0)
+        row.update(mode=float(Mode.FORCE), x_ref=130e-6, f_ref=0.02, **values)
+        msg = JointState(name=list(STATE_NAMES), position=[row[n] for n in STATE_NAMES])
+        msg.header.stamp = to_stamp(t)
+        return msg
+
+    limit = node.task.p.force_unreachable_s
+    node.on_state(state(1.1, unreachable_s=limit / 2, force_reachable=0.03,
+                        stiffness_est=520.0))
+    assert node.task.phase is Phase.LOADING
+    node.on_state(state(1.2, unreachable_s=limit, force_reachable=0.03, stiffness_est=520.0))
+    assert node.task.phase is Phase.UNLOADING
+    assert 'force not reachable: the measured stiffness 520 N/m' in node.task.reason
