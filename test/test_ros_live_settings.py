@@ -451,6 +451,7 @@ def test_the_task_node_ends_the_loading_on_the_controllers_reach(ctx):
     message (``stiffness_est``, ``force_reachable``, ``unreachable_s``): an unreachable F_d
     ends the loading early over DDS as in-process, naming the measured stiffness."""
     from sensor_msgs.msg import JointState
+
     from piezo_fp_control.ros.messages import STATE_NAMES, to_stamp
     from piezo_fp_control.ros.task_node import CellTaskNode
     node = make(ctx, CellTaskNode)
