@@ -281,11 +281,12 @@ def force_loop_matrix(p: Any, plant: PlantModel, object_stiffness_n_per_m: float
     ``sigma = 1``), ``sigma = impedance_design_stiffness / scheduled``::
 
         S_f = v^ + (C_c / M_c) y + int_f / M_c,     int_f += sigma F_e T
-        u   = C v^ + K y + F_c - (M / M_c)(C_c v^ + sigma F_e) - (eta_3 / eps_2 + eta_4) S_f
+        u   = C v^ + K y + F_c - (M / M_c)(C_c v^ + sigma F_c) - (eta_3 / eps_2 + eta_4) S_f
         F_c += alpha (F_e - F_c),   alpha = T / (force_cancel_time_constant_s + T)
 
-    (``F_c``: the cancellation's low-passed force, the state ``s[6]``; ``alpha = 1``, no
-    filter, makes it ``F_e`` and adds an eigenvalue 0.)
+    (``F_c``: the low-passed force that the law uses directly, the state ``s[6]``; the
+    integral takes the raw ``F_e``; ``alpha = 1``, no filter, makes ``F_c = F_e`` and adds an
+    eigenvalue 0.)
     """
     sigma = 1.0 if scheduled_n_per_m is None else \
         p.impedance_design_stiffness_n_per_m / scheduled_n_per_m
