@@ -196,7 +196,7 @@ def _effort(ctrl, force_mode: bool) -> float:
 
 
 FORCE_LAW = {'impedance_mass_kg', 'impedance_damping_n_s_per_m', 'eta_3_n', 'eta_4_n_s_per_m',
-             'boundary_layer_2_m_per_s'}
+             'boundary_layer_2_m_per_s', 'force_cancel_time_constant_s'}
 #: Gains and model fields that do not change one sample's output: they shape the envelope
 #: the closed loop is checked on.
 ENVELOPE = {'object_stiffness_min_n_per_m', 'object_stiffness_max_n_per_m'}
