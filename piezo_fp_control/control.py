@@ -376,6 +376,9 @@ class FPController:
         self.supervisor = SwitchingSupervisor(params.f_p2f_n, params.f_f2p_n,
                                               params.debounce_samples)
         self.estimator = StiffnessEstimator(params.stiffness_window_s)
+        # the measured force above which the approach's samples feed the estimate and count
+        # as a touch: a third of F_P2F (5 mN: four times the Nano17's noise)
+        self.touch_n = params.f_p2f_n / 3.0
         self.reset(0.0)
 
     def set_params(self, params: ControllerParams) -> None:
@@ -391,11 +394,10 @@ class FPController:
         s.f_p2f_n, s.f_f2p_n, s.debounce = (params.f_p2f_n, params.f_f2p_n,
                                             params.debounce_samples)
         self.estimator.window_s = params.stiffness_window_s
+        self.touch_n = params.f_p2f_n / 3.0
         if not params.impedance_scheduling:
-            self._k_sched, self.schedule = params.impedance_design_stiffness_n_per_m, 1.0
             self.v_ff = 0.0
-        elif self.k_est is not None:
-            self._adopt(self.k_est)
+        self._schedule_on(self.k_est)
 
     def reset(self, position_m: float, start_effort_n: float | None = None) -> None:
         """Position mode, at rest at the measured ``position_m``, no integral history.
@@ -418,8 +420,7 @@ class FPController:
         self.estimator.reset()
         self.k_est: float | None = None      # the last accepted estimate (N/m)
         self._approach_k: float | None = None
-        self._k_sched = self.p.impedance_design_stiffness_n_per_m
-        self.schedule = 1.0                  # design stiffness / scheduled stiffness
+        self._schedule_on(None)
         self.force_reachable_n = math.nan
         self.unreachable_s = 0.0
         self._phase_prev: Phase | None = None
@@ -515,22 +516,15 @@ class FPController:
                 + self.int_f / p.impedance_mass_kg)
 
     # -- the stiffness estimate and the schedule ---------------------------------------------
-    @property
-    def stiffness_n_per_m(self) -> float:
-        """The contact stiffness the force law is scheduled on (N/m): the online estimate
-        within the stated object range, else ``impedance_design_stiffness_n_per_m``.
-        """
-        return self._k_sched
-
     def _estimate(self, position_m: float, force_n: float, phase: Phase, fd_rate: float,
                   dt: float) -> None:
         """Feed the stiffness estimator (see :mod:`.stiffness` for where, and why there)."""
         est = self.estimator
-        touching = force_n > self.p.f_p2f_n / 3.0          # touch_n, inlined: every sample
+        touching = force_n > self.touch_n
         if self.supervisor.mode is Mode.POSITION:
             if phase is Phase.APPROACH and touching:
                 self._approach_k = est.update(position_m, force_n, dt) or self._approach_k
-            elif self._approach_k is None:
+            elif self._approach_k is None and not est.empty:
                 est.clear()
             return
         if phase is Phase.LOADING and fd_rate > 0.0 and touching:
@@ -538,22 +532,13 @@ class FPController:
             if k is not None:
                 self._adopt(k)
 
-    @property
-    def touch_n(self) -> float:
-        """The measured force above which the approach's samples feed the estimate: a
-        third of F_P2F (5 mN by default: four times the Nano17's noise, so the free-space
-        samples stay out).
-        """
-        return self.p.f_p2f_n / 3.0
-
     def _new_contact(self) -> None:
         """A new approach: the next object is not the last one; back to the design."""
         self._touches = 0
         self._guarded = None
         self.estimator.reset()
         self.k_est = self._approach_k = None
-        self._k_sched = self.p.impedance_design_stiffness_n_per_m
-        self.schedule = 1.0
+        self._schedule_on(None)
 
     def _guard_contact(self, phase: Phase, segment, force_n: float, dt: float) -> None:
         """The guarded approach of a :class:`.Move` with a contact speed: from the touch (two
@@ -578,15 +563,22 @@ class FPController:
         g[0] = min(g[0] + g[1] * dt, max(segment.end_m, g[0]))
 
     def _adopt(self, k: float) -> None:
-        p = self.p
         self.k_est = k
-        if p.impedance_scheduling:
-            self._k_sched = min(max(k, p.object_stiffness_min_n_per_m),
-                                p.object_stiffness_max_n_per_m)
-            self.schedule = p.impedance_design_stiffness_n_per_m / self._k_sched
+        self._schedule_on(k)
 
-    def _reachable(self, position_m: float, force_n: float, phase: Phase, force_segment,
-                   fd: float, dt: float) -> None:
+    def _schedule_on(self, k: float | None) -> None:
+        """Schedule the force law on the estimate ``k`` (clipped to the object range), or on
+        the design stiffness (None, or without ``impedance_scheduling``): ``_k_sched`` and
+        ``schedule`` (its ``sigma^-1``) are only ever set here.
+        """
+        p = self.p
+        k0 = p.impedance_design_stiffness_n_per_m
+        self._k_sched = k0 if k is None or not p.impedance_scheduling else \
+            min(max(k, p.object_stiffness_min_n_per_m), p.object_stiffness_max_n_per_m)
+        self.schedule = k0 / self._k_sched
+
+    def _reachable(self, position_m: float, force_n: float, force_segment, fd: float,
+                   dt: float) -> None:
         """In the loading: the largest force that the travel the controller allows (to the
         contact point plus ``max_indentation_m``) can give, and how long it has stayed below
         the loading's target.
@@ -599,8 +591,7 @@ class FPController:
         flat punch: ``n = 1``) is judged unreachable while it is reachable; a spring is judged
         late (the bound is exact for it only near the limit), a hopeless target at once.
         """
-        if self.supervisor.mode is not Mode.FORCE or phase is not Phase.LOADING \
-                or self.k_est is None:
+        if self.supervisor.mode is not Mode.FORCE or self.k_est is None:
             self.force_reachable_n = math.nan
             self.unreachable_s = 0.0
             return
@@ -777,9 +768,10 @@ class FPController:
             s_p = ed + p.lambda_1_per_s * e + p.lambda_2_per_s2 * self.int_e
             u = base + self._robust_p(s_p)
             self.x_ref, self.v_ref = xd, vd
-        if phase is Phase.LOADING or self.unreachable_s or self.force_reachable_n \
-                == self.force_reachable_n:                 # (not NaN: set in the loading)
-            self._reachable(position_m, force_n, phase, force_segment, fd, dt)
+        if phase is Phase.LOADING:
+            self._reachable(position_m, force_n, force_segment, fd, dt)
+        elif self.unreachable_s or not math.isnan(self.force_reachable_n):
+            self.force_reachable_n, self.unreachable_s = math.nan, 0.0
         self.last_u = u
         out = ControlOutput(u, mode, switched, self.x_ref, self.v_ref, fd, s_p, s_f,
                             self.drive_limited_s,

@@ -71,6 +71,7 @@ class PlayBank:
         if self.r.ndim != 1 or np.any(self.r < 0) or not np.all(np.isfinite(self.r)):
             raise ValueError('thresholds must be a 1-D array of finite values >= 0')
         self._r = self.r.tolist()
+        self._no_weights = [0.0] * len(self._r)
         self._z: list[float] = []
         self.set_state(state)
 
@@ -85,21 +86,7 @@ class PlayBank:
 
     def step(self, x: float, weights: Sequence[float] | None = None) -> float:
         """Advance with one input sample; returns ``sum(weights * z)`` (0 without weights)."""
-        z = self._z
-        total = 0.0
-        for i, r in enumerate(self._r):
-            zi = z[i]
-            lo = x - r
-            if zi < lo:
-                zi = lo
-            else:
-                hi = x + r
-                if zi > hi:
-                    zi = hi
-            z[i] = zi
-            if weights is not None:
-                total += weights[i] * zi
-        return total
+        return self.advance(x, self._no_weights if weights is None else weights)
 
     def advance(self, x: float, weights: Sequence[float]) -> float:
         """:meth:`step` with weights, into a new state list: the previous one (``_z`` before

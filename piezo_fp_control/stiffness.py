@@ -43,7 +43,8 @@ class StiffnessEstimator:
         self.window_s = window_s
         self.rel_error_max = rel_error_max
         self.min_samples = min_samples
-        self._decay = (None, 0.0)              # (dt, exp(-dt / window)) of the last sample
+        self._decay_for = (0.0, 0.0)           # (dt, window) that _decay is exp(-dt / window) of
+        self._decay = 0.0
         self.reset()
 
     def reset(self) -> None:
@@ -52,10 +53,13 @@ class StiffnessEstimator:
         self.value: float | None = None        # the last accepted slope, N/m
         self.std_error = math.inf               # its standard error, N/m
 
+    @property
+    def empty(self) -> bool:
+        """No sample in the present window."""
+        return self._x0 is None
+
     def clear(self) -> None:
         """Start a new window (the accepted estimate is kept)."""
-        if getattr(self, '_x0', 0.0) is None:
-            return                              # already clear (called at every free sample)
         self._x0 = self._f0 = None
         self._w = self._w2 = self._sx = self._sf = self._sxx = self._sxf = self._sff = 0.0
 
@@ -65,10 +69,10 @@ class StiffnessEstimator:
         """
         if self._x0 is None:
             self._x0, self._f0 = x_m, f_n
-        key, a = self._decay
-        if key != (dt_s, self.window_s):
-            a = math.exp(-dt_s / self.window_s)
-            self._decay = ((dt_s, self.window_s), a)
+        if self._decay_for != (dt_s, self.window_s):      # the period rarely changes
+            self._decay_for = (dt_s, self.window_s)
+            self._decay = math.exp(-dt_s / self.window_s)
+        a = self._decay
         x, f = x_m - self._x0, f_n - self._f0
         self._w = a * self._w + 1.0
         self._w2 = a * a * self._w2 + 1.0
