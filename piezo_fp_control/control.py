@@ -577,6 +577,25 @@ class FPController:
             min(max(k, p.object_stiffness_min_n_per_m), p.object_stiffness_max_n_per_m)
         self.schedule = k0 / self._k_sched
 
+    def _schedule_on_interval(self, last: tuple[float, float] | None) -> None:
+        """At the switch with no accepted estimate: if the latest slope's 95 % interval
+        (``k +- 2 se``) lies above the design stiffness ``k_0``, the law is scheduled on its
+        lower end; otherwise it stays on ``k_0`` (unscheduled). Barring an error of more than
+        2 se, the object is then at least as stiff as the schedule, which is above ``k_0``:
+        the loop lies between the design and the unscheduled law, never faster than with no
+        estimate (it passes less of the sensor's noise) nor slower than designed. Why: a short
+        guarded contact on a stiff object (0.5 um from the touch to F_P2F on 20 kN/m) often
+        leaves the slope's error just above the 20 % an estimate needs, and the contact dwell
+        then ran at the unscheduled law's double pole at 400 rad/s instead of 53.6 rad/s. (On
+        an object softer than ``k_0`` the unscheduled law is slower than designed, not
+        noisier, and the loading's first estimate comes within a few samples.)
+        """
+        if last is None or not self.p.impedance_scheduling:
+            return
+        lower = last[0] - 2.0 * last[1]
+        if lower > self.p.impedance_design_stiffness_n_per_m:
+            self._schedule_on(lower)
+
     def _reachable(self, position_m: float, force_n: float, force_segment, fd: float,
                    dt: float) -> None:
         """In the loading: the largest force that the travel the controller allows (to the
@@ -713,6 +732,8 @@ class FPController:
                 self.x_sw, self.v_sw, self.int_f = position_m, v_hat, 0.0
                 if self._approach_k is not None:              # measured on the way in
                     self._adopt(self._approach_k)
+                else:
+                    self._schedule_on_interval(self.estimator.last)
                 self.x_ff = 0.0
                 self.v_ff = fd_rate / self._k_sched if p.impedance_scheduling else 0.0
                 self.u_hold = u_prev - self._force_terms(position_m, v_hat, force_n, fd)

@@ -391,7 +391,12 @@ def scheduled_estimates(p: Any, object_stiffness_n_per_m: float) -> list[float]:
     lo, hi = p.object_stiffness_min_n_per_m, p.object_stiffness_max_n_per_m
     f = SCHEDULE_ERROR_FACTOR
     ke = object_stiffness_n_per_m
-    return sorted({min(max(v, lo), hi) for v in (ke / f, ke, ke * f)})
+    # with no accepted estimate, on an object stiffer than the design, the law may be
+    # scheduled anywhere from the design stiffness up to the object's
+    # (FPController._schedule_on_interval)
+    extra = (p.impedance_design_stiffness_n_per_m,) if \
+        ke > p.impedance_design_stiffness_n_per_m else ()
+    return sorted({min(max(v, lo), hi) for v in (ke / f, ke, ke * f) + extra})
 
 
 def _analyse(p: Any) -> StabilityReport:

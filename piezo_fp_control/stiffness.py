@@ -61,6 +61,7 @@ class StiffnessEstimator:
     def clear(self) -> None:
         """Start a new window (the accepted estimate is kept)."""
         self._x0 = self._f0 = None
+        self.last: tuple[float, float] | None = None   # the latest (slope, se), even refused
         self._w = self._w2 = self._sx = self._sf = self._sxx = self._sxf = self._sff = 0.0
 
     def update(self, x_m: float, f_n: float, dt_s: float) -> float | None:
@@ -96,6 +97,7 @@ class StiffnessEstimator:
         resid = max(var_f - slope * cov, 0.0)
         # n_eff - 2: two parameters fitted (slope and intercept)
         se = math.sqrt(resid / (var_x * max(n_eff - 2.0, 1.0)))
+        self.last = (slope, se)
         if se > self.rel_error_max * slope:
             return None
         self.value, self.std_error = slope, se

@@ -239,8 +239,12 @@ def test_the_schedule_is_checked_on_estimates_a_factor_off():
     for ke in st.object_stiffnesses(DEFAULT):
         est = st.scheduled_estimates(DEFAULT, ke)
         lo, hi = DEFAULT.object_stiffness_min_n_per_m, DEFAULT.object_stiffness_max_n_per_m
-        assert min(max(ke / st.SCHEDULE_ERROR_FACTOR, lo), hi) == est[0]
-        assert min(max(ke * st.SCHEDULE_ERROR_FACTOR, lo), hi) == est[-1]
+        k0 = DEFAULT.impedance_design_stiffness_n_per_m
+        clip = [min(max(v, lo), hi) for v in (ke / st.SCHEDULE_ERROR_FACTOR, ke,
+                                              ke * st.SCHEDULE_ERROR_FACTOR)]
+        # a factor either side, and on a stiffer object than the design the design itself
+        # (the lower end of a slope's interval, FPController._schedule_on_interval)
+        assert est == sorted(set(clip + ([k0] if ke > k0 else [])))
     # scheduled on the object itself, the impedance has its design poles on any object: about
     # the same spectral radius on each (to the stage's compliance K/(K + k_e), which the
     # cancellation's filter leaves to the sliding mode above 500 rad/s); fixed, it spans more

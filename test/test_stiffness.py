@@ -91,6 +91,32 @@ def test_the_approach_measures_the_contact_and_the_switch_adopts_it():
                                           / k, rel=1e-6)
 
 
+def test_a_refused_slope_schedules_on_the_lower_end_of_its_interval_above_the_design():
+    """No accepted estimate at the switch: the law goes on ``k - 2 se`` when that is above the
+    design stiffness (between the design and the unscheduled law), else stays unscheduled."""
+    k0 = ControllerParams().impedance_design_stiffness_n_per_m
+    ctrl = FPController(ControllerParams())
+    ctrl.reset(100e-6)
+    for last, sched in (((20000.0, 4500.0), 11000.0), ((8000.0, 2000.0), k0),
+                        ((1000.0, 100.0), k0), (None, k0), ((6.0e4, 1.0e3), 3.0e4)):
+        ctrl._schedule_on(None)
+        ctrl._schedule_on_interval(last)
+        assert ctrl.schedule == pytest.approx(k0 / sched, rel=1e-12), last
+        assert ctrl.k_est is None                  # not an estimate: nothing is reported
+    off = FPController(dataclasses.replace(ControllerParams(), impedance_scheduling=False,
+                                           object_stiffness_min_n_per_m=1000.0))
+    off.reset(100e-6)
+    off._schedule_on_interval((20000.0, 1000.0))
+    assert off.schedule == 1.0
+    # through the switch: every slope refused, the last one (exact here) schedules the law
+    ctrl = FPController(ControllerParams())
+    ctrl.reset(100e-6)
+    ctrl.estimator.rel_error_max = -1.0             # (an exact slope has se 0)
+    _contact(ctrl, 20000.0, 20e-6, 200, Phase.APPROACH)
+    assert ctrl.mode is Mode.FORCE and ctrl.k_est is None
+    assert ctrl.schedule == pytest.approx(k0 / 20000.0, rel=1e-3)
+
+
 def test_scheduling_off_is_the_fixed_law():
     """Without the schedule the law is the one before it: no feed-forward, sigma 1."""
     p = dataclasses.replace(ControllerParams(), impedance_scheduling=False,
