@@ -23,7 +23,7 @@ fp_controller:
     f_f2p_n: 0.017
     debounce_samples: 1                # a 15 mN spike at 0 N is a 12-sigma event: no false trigger
     spline_duration_s: 0.05
-    track_time_constant_s: 0.02
+    track_time_constant_s: 0.01       # 20 ms lagged a soft object's unloading ~0.65 um at F2P
     # Safety: a measured force above this leaves force mode and retracts
     force_limit_n: 0.160               # measured force above: leave force mode, retract (the stage
                                        # interlock's hard limit is 165 mN true)

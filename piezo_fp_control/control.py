@@ -78,7 +78,7 @@ from .safety import fault_code, GuardParams, SensorGuard
 from .stability import check_closed_loop, MODEL_FACTOR
 from .stiffness import StiffnessEstimator
 from .supervisor import Mode, Phase, SwitchingSupervisor
-from .trajectory import HermiteSpline, Move, RetractPlan
+from .trajectory import CONTACT_SPEED_FLOOR, HermiteSpline, Move, RetractPlan
 
 __all__ = ['ControllerParams', 'HighGainObserver', 'FPController', 'DriveState', 'sat',
            'drive_limit_sign', 'check_live_change', 'CONTACT_LOCKED']
@@ -185,7 +185,7 @@ class ControllerParams:
     f_f2p_n: float = 0.017
     debounce_samples: int = 1
     spline_duration_s: float = 0.05
-    track_time_constant_s: float = 0.02
+    track_time_constant_s: float = 0.01
     force_limit_n: float = 1.0
     safety_retract_m: float = 50e-6
     safety_retract_speed_m_per_s: float = 100e-6
@@ -547,6 +547,16 @@ class FPController:
         from the planned reference, which stays C1. Why: the force rises ``k v T`` a sample at
         the speed ``v``; on a 20 kN/m object at 100 um/s that is 2 mN, more than the 7.9 % of
         F_P2F that the contact overshoot may reach, whatever the law does after the switch.
+
+        On an object stiffer than the law's design (the latest slope's lower end ``k - 2 se``
+        above ``impedance_design_stiffness_n_per_m``) the speed falls further as the
+        low-passed force nears F_P2F, in proportion to what is left from the touch level to
+        it, down to :data:`.CONTACT_SPEED_FLOOR` of the contact speed (5 um/s): the braking
+        after the switch, ``v M_c/C_c``, and the late switch that the sensor's 3.1 mN steps
+        cause shrink with the speed (on 20 kN/m at 20 um/s, 25 nm and 0.4 mN a sample: most
+        of the 1.19 mN that the overshoot bar allows). On softer objects the speed stays: a
+        slow approach there lets the noise switch early, at a lower true force. The speed
+        only ever falls (at most ``contact_decel_m_per_s2``), so the reference stays C1.
         """
         if phase is not Phase.APPROACH or self.supervisor.mode is not Mode.POSITION \
                 or not isinstance(segment, Move) or segment.contact_speed_m_per_s <= 0.0 \
@@ -555,11 +565,19 @@ class FPController:
             return
         if self._guarded is None:
             self._touches = self._touches + 1 if force_n > self.touch_n else 0
-            if self._touches < 2 or self.v_ref <= segment.contact_speed_m_per_s:
+            if self._touches < 2 or \
+                    self.v_ref <= segment.contact_speed_m_per_s * CONTACT_SPEED_FLOOR:
                 return
             self._guarded, self._guard_seg = [self.x_ref, self.v_ref], segment
         g = self._guarded
-        g[1] = max(g[1] - segment.contact_decel_m_per_s2 * dt, segment.contact_speed_m_per_s)
+        target = segment.contact_speed_m_per_s
+        last = self.estimator.last
+        if last is not None and \
+                last[0] - 2.0 * last[1] > self.p.impedance_design_stiffness_n_per_m:
+            f_sw = self.p.f_p2f_n                    # stiffer than the design: slower near it
+            share = (f_sw - self.f_cancel) / (f_sw - self.touch_n)
+            target *= min(max(share, CONTACT_SPEED_FLOOR), 1.0)
+        g[1] = min(g[1], max(g[1] - segment.contact_decel_m_per_s2 * dt, target))
         g[0] = min(g[0] + g[1] * dt, max(segment.end_m, g[0]))
 
     def _adopt(self, k: float) -> None:

@@ -11,7 +11,8 @@ from __future__ import annotations
 import dataclasses
 import math
 
-__all__ = ['Move', 'HoldPosition', 'ForceProfile', 'ForceUnload', 'HermiteSpline', 'RetractPlan']
+__all__ = ['Move', 'HoldPosition', 'ForceProfile', 'ForceUnload', 'HermiteSpline', 'RetractPlan',
+           'CONTACT_SPEED_FLOOR']
 
 
 @dataclasses.dataclass(frozen=True)
@@ -25,6 +26,11 @@ class HoldPosition:
         return self.position_m, 0.0, 0.0
 
 
+#: The guarded approach's lowest speed, as a share of the contact speed: on an object stiffer
+#: than the force law's design, the guard slows from the contact speed towards it as the force
+#: nears the switch (:meth:`.FPController._guard_contact`).
+CONTACT_SPEED_FLOOR = 0.25
+
 @dataclasses.dataclass(frozen=True)
 class Move:
     """Move from ``start_m`` to ``end_m`` at constant speed, trapezoidal velocity (C1).
@@ -33,9 +39,10 @@ class Move:
     ``accel_m_per_s2``) or already at speed; always decelerates to rest at ``end_m``.
 
     ``contact_speed_m_per_s`` > 0 makes it a guarded approach: from the touch on, the
-    controller goes on at no more than that speed, reached at ``contact_decel_m_per_s2``
-    (:meth:`.FPController._guard_contact`); :attr:`deadline_s` is then when the move ends at
-    the latest.
+    controller goes on at no more than that speed, reached at ``contact_decel_m_per_s2``, and
+    on an object stiffer than its design at down to :data:`CONTACT_SPEED_FLOOR` of it near the
+    switch (:meth:`.FPController._guard_contact`); :attr:`deadline_s` is then when the move
+    ends at the latest.
     """
 
     t0_s: float
@@ -79,15 +86,15 @@ class Move:
 
     @property
     def deadline_s(self) -> float:
-        """When the move has arrived at the latest: at ``t0_s + duration_s``, or, guarded
-        at a lower contact speed, as if all of it went at that speed (a bound: the guard may
-        start anywhere).
+        """When the move has arrived at the latest: at ``t0_s + duration_s``, or, guarded,
+        as if all of it went at the guard's lowest speed, :data:`CONTACT_SPEED_FLOOR` of the
+        contact speed (a bound: the guard may start anywhere).
         """
         end = self.t0_s + self.duration_s
-        v_c = self.contact_speed_m_per_s
-        if v_c <= 0.0 or v_c >= self.speed_m_per_s:
+        v_min = CONTACT_SPEED_FLOOR * self.contact_speed_m_per_s
+        if v_min <= 0.0 or v_min >= self.speed_m_per_s:
             return end
-        return end + abs(self.end_m - self.start_m) / v_c
+        return end + abs(self.end_m - self.start_m) / v_min
 
     def evaluate(self, t: float) -> tuple[float, float, float]:
         """(position m, velocity m/s, acceleration m/s^2) at time ``t``."""

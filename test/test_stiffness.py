@@ -10,7 +10,7 @@ from piezo_fp_control.control import ControllerParams, FPController
 from piezo_fp_control.stiffness import StiffnessEstimator
 from piezo_fp_control.supervisor import Mode, Phase
 from piezo_fp_control.task import CellTask, TaskParams
-from piezo_fp_control.trajectory import ForceProfile, Move
+from piezo_fp_control.trajectory import CONTACT_SPEED_FLOOR, ForceProfile, Move
 
 DT = 1e-3
 NOISE_N = 1.2e-3          # the Nano17's noise of the simulated stage
@@ -196,25 +196,37 @@ def test_the_guarded_approach_slows_from_the_touch_and_stays_c1():
     # before the touch: the plan itself
     for ti, xi in zip(t[before], x[before]):
         assert xi == pytest.approx(move.evaluate(ti)[0], abs=1e-15)
-    # after it: the speed falls at contact_decel_m_per_s2 to contact_speed_m_per_s, and the
-    # reference stays C1 (its step from one sample to the next is its own velocity's)
+    # after it: the speed falls at contact_decel_m_per_s2 to contact_speed_m_per_s and, on
+    # this object stiffer than the design, below it towards the floor as the force nears
+    # F_P2F; it never rises, and the reference stays C1 (its step from one sample to the
+    # next is its own velocity's)
     slowed = v < 100e-6 - 1e-12
     assert slowed.any() and mode[-1] is Mode.FORCE
     dv = np.diff(v[: mode.index(Mode.FORCE)])
-    assert np.all(dv >= -move.contact_decel_m_per_s2 * DT * (1 + 1e-9))
-    assert np.min(v[: mode.index(Mode.FORCE)]) >= move.contact_speed_m_per_s - 1e-15
+    assert np.all(dv >= -move.contact_decel_m_per_s2 * DT * (1 + 1e-9)) and np.all(dv <= 0.0)
+    v_in = v[: mode.index(Mode.FORCE)]
+    assert np.min(v_in) >= CONTACT_SPEED_FLOOR * move.contact_speed_m_per_s - 1e-15
+    assert np.min(v_in) < 0.7 * move.contact_speed_m_per_s       # tapered near the switch
     dx = np.diff(x[: mode.index(Mode.FORCE)])
     np.testing.assert_allclose(dx, v[1: mode.index(Mode.FORCE)] * DT, atol=1e-15)
 
 
 def test_the_guarded_approach_is_off_at_zero_and_below_its_speed():
-    for speed, contact_speed in ((100e-6, 0.0), (20e-6, 20e-6)):
+    """Off at a contact speed of 0; at the contact speed itself, only an object stiffer than
+    the design slows it (the taper), a softer one leaves the plan as it is."""
+    for speed, contact_speed, k in ((100e-6, 0.0, 20000.0), (20e-6, 20e-6, 2000.0)):
         ctrl = FPController(ControllerParams())
         ctrl.reset(100e-6)
-        rows, move = _approach(ctrl, speed, 20000.0, 110e-6, 150, contact_speed)
+        rows, move = _approach(ctrl, speed, k, 101e-6, 600, contact_speed)
+        assert rows[-1][3] is Mode.FORCE
         for t, x, _, mode in rows:
             if mode is Mode.POSITION:
                 assert x == pytest.approx(move.evaluate(t)[0], abs=1e-15)
+    ctrl = FPController(ControllerParams())
+    ctrl.reset(100e-6)
+    rows, move = _approach(ctrl, 20e-6, 20000.0, 101e-6, 600, 20e-6)
+    v = [r[2] for r in rows if r[3] is Mode.POSITION]
+    assert min(v) < 0.7 * 20e-6 and min(v) >= CONTACT_SPEED_FLOOR * 20e-6 - 1e-15
 
 
 def test_the_schedule_changes_the_force_law():
@@ -244,8 +256,9 @@ def test_the_task_plans_the_guard_and_waits_for_it():
         move = task.position_segment
         assert move.contact_speed_m_per_s == contact_speed
         plain = move.t0_s + move.duration_s
-        assert move.deadline_s == pytest.approx(
-            plain + (p.approach_max_distance_m / contact_speed if contact_speed else 0.0))
+        assert move.deadline_s == pytest.approx(plain + (
+            p.approach_max_distance_m / (CONTACT_SPEED_FLOOR * contact_speed)
+            if contact_speed else 0.0))
         task.step(plain + 1e-3, Mode.POSITION)
         assert (task.phase is Phase.APPROACH) == bool(contact_speed)
         task.step(move.deadline_s + 1e-3, Mode.POSITION)
