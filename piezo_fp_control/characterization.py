@@ -14,10 +14,17 @@ side of it, which pin the contact point (the model says 0 there).
 Models, simulated on the *measured* indentation history ``delta = x - x_c`` (the fit sees
 the force that the model would give for the indentation that was measured):
 
-* ``kelvin_voigt``: ``F = k delta + c delta'`` while positive, ``delta'`` the backward
-  difference of the measured position (a central one reads the position after the
-  controller's answer to the sample's own force noise: that biases ``c`` to < 0);
-  parameters ``contact_position_m``, ``stiffness_n_per_m``, ``damping_n_s_per_m``.
+* ``kelvin_voigt``: ``F = k delta + c delta'`` while positive; parameters
+  ``contact_position_m``, ``stiffness_n_per_m``, ``damping_n_s_per_m``. ``c`` is fitted on
+  the samples in position mode (the approach and the retraction; the central difference of
+  the measured position there), where the motion does not depend on the force noise. In
+  force mode the velocity the record holds is the stage's 250 Hz jitter, which the
+  controller makes from the force noise itself: the backward difference reads it low (``c``
+  ~0 on 8 N s/m), any differentiator that uses later samples high (it reads the
+  controller's answer to the sample's own noise). The dashpot's term there gets a
+  coefficient of its own, ``force_mode_damping_n_s_per_m``, a nuisance reported under
+  ``fit``. Without phases, or with fewer than :data:`MIN_FREE_CONTACT` samples in contact
+  in position mode, one ``c`` on the backward difference throughout.
 * ``hertz_sls``: a sphere on a standard linear solid by the Lee-Radok hereditary integral,
   ``F = A (E_inf psi + (E0 - E_inf) q)``, ``psi = max(delta, 0)^(3/2)``,
   ``A = 4 sqrt(R) / (3 (1 - nu^2))``, ``q`` the fading memory of ``d psi`` updated exactly
@@ -83,6 +90,11 @@ UNITS = {'contact_position_m': 'm', 'stiffness_n_per_m': 'N/m',
          'damping_n_s_per_m': 'N s/m', 'instantaneous_modulus_pa': 'Pa',
          'relaxed_modulus_pa': 'Pa', 'relaxation_time_s': 's', 'dissipated_energy_j': 'J'}
 
+#: Terms fitted with the object's that are not the object's (reported under ``fit``, with
+#: their units): the dashpot seen through the force-mode motion, which the controller makes
+#: from the force noise itself (see :func:`fit_kelvin_voigt`).
+NUISANCE_UNITS = {'force_mode_damping_n_s_per_m': 'N s/m'}
+
 #: The plant's parameter (``StageParams``) that holds each one's truth.
 TRUTH_KEYS = {'contact_position_m': 'object_position_m',
               'stiffness_n_per_m': 'object_stiffness_n_per_m',
@@ -91,10 +103,22 @@ TRUTH_KEYS = {'contact_position_m': 'object_position_m',
               'relaxed_modulus_pa': 'object_relaxed_modulus_pa',
               'relaxation_time_s': 'object_relaxation_time_s'}
 
+#: The fewest samples in contact in position mode (by the loading ramp's contact point) from
+#: which a spring's damping is fitted there (:func:`fit_kelvin_voigt`); fewer: one ``c``
+#: on the backward difference throughout.
+MIN_FREE_CONTACT = 20
+
+#: The contact point's step (um, the fit's unit for it) in the Jacobian's central differences.
+CONTACT_STEP_UM = 0.01
+
 #: Relaxation times tried for the starting value of the Hertz fit (s).
 TAU_GRID_S = tuple(float(x) for x in np.geomspace(0.03, 30.0, 25))
 
 _FIT_PHASES = (Phase.APPROACH, Phase.LOADING, Phase.HOLD, Phase.UNLOADING, Phase.RETRACT)
+
+#: The fitted phases in position mode (the task switches to force control in the approach
+#: and back in the unloading, then starts the retraction).
+_POSITION_PHASES = (Phase.APPROACH, Phase.RETRACT)
 
 
 @dataclasses.dataclass
@@ -133,7 +157,14 @@ class Characterization:
         ci95, unit}}.
         """
         return {n: {'value': self.value(n), 'ci95': list(self.ci95[n]), 'unit': 'N'}
-                for n in self.names if n not in UNITS}
+                for n in self.names if n not in UNITS and n not in NUISANCE_UNITS}
+
+    def nuisance_terms(self) -> dict:
+        """The fitted terms that are neither the object's nor the sensor's: {name: {value,
+        ci95, unit}} (:data:`NUISANCE_UNITS`).
+        """
+        return {n: {'value': self.value(n), 'ci95': list(self.ci95[n]),
+                    'unit': NUISANCE_UNITS[n]} for n in self.names if n in NUISANCE_UNITS}
 
     def value(self, name: str) -> float:
         """The fitted value of ``name`` (or the dissipated energy)."""
@@ -165,6 +196,7 @@ class Characterization:
                     'force_sensor': {'resolution_n': self.force_resolution_n,
                                      **self.sensor_terms()},
                     'sensor_loop_area_j': self.sensor_loop_j,
+                    **self.nuisance_terms(),
                     'correlation': {a: {b: float(corr[i, j]) for j, b in enumerate(self.names)}
                                     for i, a in enumerate(self.names)}},
             'interval': 'covariance of the least-squares fit (s^2 (J^T J)^-1, s from the '
@@ -353,7 +385,11 @@ def _fit(model, names, scale, offset, p0, lower, force_of, data, given) -> Chara
         fm = force_of(v)
         out = np.empty((f.size, p.size))
         for i in range(n_obj):
-            h = 1e-6 * max(1.0, abs(p[i]))
+            # the contact point (in um) by 10 nm: the model may jump where it touches (a
+            # dashpot's c v at once), and the fit's optimum sits on such a kink, at a
+            # sample; a step of 1e-12 m across it would read the jump as a slope
+            h = CONTACT_STEP_UM if names[i] == 'contact_position_m' else \
+                1e-6 * max(1.0, abs(p[i]))
             up, down = p.copy(), p.copy()
             up[i] += h
             down[i] -= h
@@ -393,16 +429,37 @@ def fit_kelvin_voigt(t_s: np.ndarray, position_m: np.ndarray, force_n: np.ndarra
     # answers n_k with x_k+1), so the regressor is independent of the residual there
     rate = np.diff(x, prepend=x[0]) / np.diff(t, prepend=t[0] - 1.0)
     k0, xc0 = _ramp_line(x, f, f)
+    names = ('contact_position_m', 'stiffness_n_per_m', 'damping_n_s_per_m')
     # scaled variables: contact point in um from its start value, k in k0, c in 10 ms k0
     scale = np.array([1e-6, k0, 0.01 * k0])
     offset = np.array([xc0, 0.0, 0.0])
+    p0, lower = np.array([0.0, 1.0, 0.0]), np.array([-np.inf, 0.0, -np.inf])
+    free = None if phase is None else np.isin(np.asarray(phase, dtype=float)[w],
+                                              [float(q) for q in _POSITION_PHASES])
+    if free is None or free.all() or np.count_nonzero(free & (x > xc0)) < MIN_FREE_CONTACT:
+        def force_of(v):
+            return kelvin_voigt_force(x - v[0], rate, v[1], v[2])
+    else:
+        # c from the samples in position mode (the approach and the retraction), where the
+        # motion does not answer the force noise, by the central difference (the velocity
+        # at the sample); in force mode the dashpot's term has a coefficient of its own
+        # (a nuisance, reported under ``fit``), since there the stage's 250 Hz jitter,
+        # which the controller makes from the noise, is all the velocity the record holds:
+        # the backward difference reads it low (c ~ 0 on 8 N s/m), later samples high
+        # (the controller's answer to each sample's noise)
+        central = np.gradient(x, t)
+        rate_free = np.where(free, central, 0.0)
+        rate_forced = np.where(free, 0.0, rate)
+        names += ('force_mode_damping_n_s_per_m',)
+        scale, offset = np.append(scale, 0.01 * k0), np.append(offset, 0.0)
+        p0, lower = np.append(p0, 0.0), np.append(lower, -np.inf)
 
-    def force_of(v):
-        return kelvin_voigt_force(x - v[0], rate, v[1], v[2])
+        def force_of(v):
+            delta = x - v[0]
+            out = v[1] * delta + v[2] * rate_free + v[3] * rate_forced
+            return np.where(delta > 0.0, np.maximum(out, 0.0), 0.0)
 
-    return _fit('kelvin_voigt', ('contact_position_m', 'stiffness_n_per_m',
-                                 'damping_n_s_per_m'), scale, offset,
-                np.array([0.0, 1.0, 0.0]), np.array([-np.inf, 0.0, -np.inf]), force_of,
+    return _fit('kelvin_voigt', names, scale, offset, p0, lower, force_of,
                 (t, x, f, phase, w), {})
 
 

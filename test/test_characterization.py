@@ -61,6 +61,27 @@ def _history():
     return np.concatenate(ts), np.concatenate(ds), np.concatenate(ps)
 
 
+def _spring_history():
+    """A spring's cycle as the controller runs it (t, delta, phase): the approach goes on
+    into contact up to F_P2F (3 um on 5 kN/m, in position mode), a 1.5 s ramp to 30 um,
+    a 5 s hold, a 1.5 s unloading to F_F2P (3.4 um), and the retraction leaves the contact
+    in position mode at 50 um/s.
+    """
+    seg = [(Phase.APPROACH, 0.625, lambda s: -2e-6 + 8e-6 * s),
+           (Phase.LOADING, 1.5, lambda s: 3e-6 + 27e-6 * s / 1.5),
+           (Phase.HOLD, 5.0, lambda s: np.full(s.size, 30e-6)),
+           (Phase.UNLOADING, 1.5, lambda s: 30e-6 - 26.6e-6 * s / 1.5),
+           (Phase.RETRACT, 0.5, lambda s: 3.4e-6 - 50e-6 * s)]
+    ts, ds, ps, t0 = [], [], [], 0.0
+    for ph, dur, shape in seg:
+        s = np.arange(int(round(dur / DT))) * DT
+        ts.append(t0 + s)
+        ds.append(shape(s))
+        ps.append(np.full(s.size, float(ph)))
+        t0 += dur
+    return np.concatenate(ts), np.concatenate(ds), np.concatenate(ps)
+
+
 def _synthetic(model: str, seed: int, quantized: bool = False):
     """A record of known parameters: the model's force on the history, the Nano17's noise,
     and if ``quantized`` its 1/320 N steps on a 21 mN bias that a tare removed.
@@ -74,8 +95,8 @@ def _synthetic(model: str, seed: int, quantized: bool = False):
         delta = delta * 1.0
     else:
         p = SPRING
-        delta = delta * 0.4                           # 30 um at the peak: 150 mN
-        rate = np.diff(delta, prepend=delta[0]) / DT
+        t, delta, phase = _spring_history()           # 30 um at the peak: 150 mN
+        rate = np.gradient(delta, DT)
         f = kelvin_voigt_force(delta, rate, p['stiffness_n_per_m'], p['damping_n_s_per_m'])
     x = p['contact_position_m'] + delta + 2e-9 * rng.standard_normal(t.size)
     meas = f + NOISE_N * rng.standard_normal(t.size)
@@ -170,14 +191,15 @@ BARS = {'instantaneous_modulus_pa': 0.05, 'relaxed_modulus_pa': 0.05,
         'relaxation_time_s': 0.10, 'stiffness_n_per_m': 0.10, 'contact_position_m': 0.10}
 
 
-#: What a spring's record cannot give at this sensor's noise, with the figures measured (seed
-#: 7, README: Characterization): the dashpot's force is c v ~ 26 uN (2 N s/m at the 13 um/s
-#: of the motion in force mode), 1 % of one force step, so c is known to +-1.7 N s/m at best;
-#: and the force is sampled with the stage's instantaneous velocity, which on this ZOH-driven
-#: 250 Hz stage is 0.77 of the sampled position's rate on average (the fit can only see the
-#: latter), so c comes out ~23 % low on top. The dissipated energy of a spring is c's.
-#: paper_spring: c -0.55 [-2.2, 1.1] vs 2; stiff_spring: c 4.0 [1.5, 6.5] vs 8 (other seeds
-#: cover: 4 of 4 for paper_spring).
+#: What a spring's record gives of its dashpot at this sensor's noise (README:
+#: Characterization). c is fitted on the contact samples in position mode (the approach from
+#: the touch to F_P2F, the retraction from F_F2P), where the motion does not answer the force
+#: noise: an unbiased c with a wide interval (paper_spring 2.08 [-3.56, 7.72] vs 2,
+#: stiff_spring 4.07 [-8.42, 16.55] vs 8, the default seed). Over 20 seeds its interval covered
+#: the truth 16 times on paper_spring at 20 um/s and 17 on stiff_spring at 100 um/s. The
+#: dissipated energy is the fitted model's loop, whose force-mode part rides on the stage's
+#: 250 Hz jitter, which the backward difference reads low: its interval covered the truth
+#: 15 times of 20 on stiff_spring at 100 um/s.
 SPRING_DAMPING = ('damping_n_s_per_m', 'dissipated_energy_j')
 
 
@@ -217,13 +239,15 @@ def test_a_springs_damping_interval_covers_its_truth(preset_run, request):
     name, _, doc, cfg = preset_run
     if cfg.stage.object_model != 'kelvin_voigt':
         pytest.skip('no dashpot')
-    # not strict: with the scheduled force law the paper spring's interval covers c at the
-    # default seed, the stiff spring's does not; over seeds neither does reliably
-    request.applymarker(pytest.mark.xfail(strict=False, reason='c is at the limit of the '
-                                          'sensor and sampled low (SPRING_DAMPING)'))
-    for key in SPRING_DAMPING:
-        entry = doc['parameters'][key]
-        assert entry['ci95'][0] <= entry['truth'] <= entry['ci95'][1], (name, key, entry)
+    entry = doc['parameters']['damping_n_s_per_m']
+    assert entry['ci95'][0] <= entry['truth'] <= entry['ci95'][1], (name, entry)
+    assert doc['fit']['force_mode_damping_n_s_per_m']['unit'] == 'N s/m'    # the nuisance
+    # not strict: the default seed's energy interval covers its truth on both springs,
+    # 15 of 20 seeds do on stiff_spring at 100 um/s (SPRING_DAMPING)
+    request.applymarker(pytest.mark.xfail(strict=False, reason="the loop's force-mode part "
+                                          'is read low from the jitter (SPRING_DAMPING)'))
+    entry = doc['parameters']['dissipated_energy_j']
+    assert entry['ci95'][0] <= entry['truth'] <= entry['ci95'][1], (name, entry)
 
 
 def test_stage_report_gives_the_same_characterization(preset_run):
