@@ -41,6 +41,18 @@ R_M, NU = 2e-3, 0.49
 SPRING = {'contact_position_m': 160e-6, 'stiffness_n_per_m': 5000.0, 'damping_n_s_per_m': 2.0}
 
 
+def _sampled(seg):
+    """(t, delta, phase) of consecutive (phase, duration s, delta(s) of the time into it)."""
+    ts, ds, ps, t0 = [], [], [], 0.0
+    for ph, dur, shape in seg:
+        s = np.arange(int(round(dur / DT))) * DT
+        ts.append(t0 + s)
+        ds.append(shape(s))
+        ps.append(np.full(s.size, float(ph)))
+        t0 += dur
+    return np.concatenate(ts), np.concatenate(ds), np.concatenate(ps)
+
+
 def _history():
     """A cycle's indentation shape: free approach, 1.5 s ramp to 70 um, 5 s hold creeping
     to 80 um, 1.5 s unloading back past the surface, free retraction (t, delta, phase).
@@ -51,14 +63,7 @@ def _history():
            (Phase.UNLOADING, 1.5, lambda s: (70e-6 + 10e-6 * (1 - math.exp(-5 / 1.2)))
             * (1 - s / 1.3)),
            (Phase.RETRACT, 0.5, lambda s: -10e-6 - 40e-6 * s)]
-    ts, ds, ps, t0 = [], [], [], 0.0
-    for ph, dur, shape in seg:
-        s = np.arange(int(round(dur / DT))) * DT
-        ts.append(t0 + s)
-        ds.append(shape(s))
-        ps.append(np.full(s.size, float(ph)))
-        t0 += dur
-    return np.concatenate(ts), np.concatenate(ds), np.concatenate(ps)
+    return _sampled(seg)
 
 
 def _spring_history():
@@ -72,14 +77,7 @@ def _spring_history():
            (Phase.HOLD, 5.0, lambda s: np.full(s.size, 30e-6)),
            (Phase.UNLOADING, 1.5, lambda s: 30e-6 - 26.6e-6 * s / 1.5),
            (Phase.RETRACT, 0.5, lambda s: 3.4e-6 - 50e-6 * s)]
-    ts, ds, ps, t0 = [], [], [], 0.0
-    for ph, dur, shape in seg:
-        s = np.arange(int(round(dur / DT))) * DT
-        ts.append(t0 + s)
-        ds.append(shape(s))
-        ps.append(np.full(s.size, float(ph)))
-        t0 += dur
-    return np.concatenate(ts), np.concatenate(ds), np.concatenate(ps)
+    return _sampled(seg)
 
 
 def _synthetic(model: str, seed: int, quantized: bool = False):
