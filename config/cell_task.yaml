@@ -8,8 +8,9 @@ cell_task:
     approach_max_distance_m: 100.0e-6  # no contact within this: abort and retract
     # Guarded approach: from the touch (two force samples above F_P2F / 3) to the switch, at
     # most this speed: the force rises k v T a sample (0: the paper's constant velocity up to
-    # the switch). Without contact, the approach gives up at the latest as if all of it
-    # went at this speed.
+    # the switch). On an object stiffer than the force law's design it tapers to a quarter
+    # of it near F_P2F. Without contact, the approach gives up at the latest as if all of it
+    # went at this speed, plus 1 s for the taper.
     contact_speed_m_per_s: 20.0e-6
     contact_decel_m_per_s2: 0.05
     contact_dwell_s: 0.1               # hold F_P2F after contact before loading

@@ -23,8 +23,12 @@ the force that the model would give for the indentation that was measured):
   ~0 on 8 N s/m), any differentiator that uses later samples high (it reads the
   controller's answer to the sample's own noise). The dashpot's term there gets a
   coefficient of its own, ``force_mode_damping_n_s_per_m``, a nuisance reported under
-  ``fit``. Without phases, or with fewer than :data:`MIN_FREE_CONTACT` samples in contact
-  in position mode, one ``c`` on the backward difference throughout.
+  ``fit``. Without phases, with every sample in position mode, or with fewer than
+  :data:`MIN_FREE_CONTACT` samples in contact in position mode, one ``c`` on the backward
+  difference throughout. (The F2P switch's own sample is labelled RETRACT though its motion
+  answers its force: one sample a cycle. A cycle aborted before the retraction leaves c to
+  the approach alone, at one speed, which the contact point nearly mimics: its interval is
+  then wide, not wrong.)
 * ``hertz_sls``: a sphere on a standard linear solid by the Lee-Radok hereditary integral,
   ``F = A (E_inf psi + (E0 - E_inf) q)``, ``psi = max(delta, 0)^(3/2)``,
   ``A = 4 sqrt(R) / (3 (1 - nu^2))``, ``q`` the fading memory of ``d psi`` updated exactly

@@ -555,21 +555,20 @@ class FPController:
         after the switch, ``v M_c/C_c``, and the late switch that the sensor's 3.1 mN steps
         cause shrink with the speed (on 20 kN/m at 20 um/s, 25 nm and 0.4 mN a sample: most
         of the 1.19 mN that the overshoot bar allows). On softer objects the speed stays: a
-        slow approach there lets the noise switch early, at a lower true force. The speed
-        only ever falls (at most ``contact_decel_m_per_s2``), so the reference stays C1.
+        slow approach there lets the noise switch early, at a lower true force.
+
+        The guard takes over from the plan only once the plan goes faster than it allows (a
+        plan that starts from rest in contact accelerates as planned), then its speed only
+        ever falls, by at most ``contact_decel_m_per_s2`` a second, and never exceeds the
+        plan's own braking to its end (``sqrt(2 a (end - x))`` at the move's acceleration):
+        touched but not switched, it comes to rest at the move's end, as the plan does. So
+        the reference stays C1.
         """
         if phase is not Phase.APPROACH or self.supervisor.mode is not Mode.POSITION \
                 or not isinstance(segment, Move) or segment.contact_speed_m_per_s <= 0.0 \
                 or self.tripped or (self._guarded is not None and segment is not self._guard_seg):
             self._guarded = None                 # another plan, or no approach: it decides
             return
-        if self._guarded is None:
-            self._touches = self._touches + 1 if force_n > self.touch_n else 0
-            if self._touches < 2 or \
-                    self.v_ref <= segment.contact_speed_m_per_s * CONTACT_SPEED_FLOOR:
-                return
-            self._guarded, self._guard_seg = [self.x_ref, self.v_ref], segment
-        g = self._guarded
         target = segment.contact_speed_m_per_s
         last = self.estimator.last
         if last is not None and \
@@ -577,7 +576,16 @@ class FPController:
             f_sw = self.p.f_p2f_n                    # stiffer than the design: slower near it
             share = (f_sw - self.f_cancel) / (f_sw - self.touch_n)
             target *= min(max(share, CONTACT_SPEED_FLOOR), 1.0)
-        g[1] = min(g[1], max(g[1] - segment.contact_decel_m_per_s2 * dt, target))
+        if self._guarded is None:
+            self._touches = self._touches + 1 if force_n > self.touch_n else 0
+            # from the touch on, it takes over once the plan goes faster than it allows
+            if self._touches < 2 or self.v_ref <= target:
+                return
+            self._guarded, self._guard_seg = [self.x_ref, self.v_ref], segment
+        g = self._guarded
+        # never faster than the plan's own braking to its end, at the plan's acceleration
+        brake = math.sqrt(2.0 * segment.accel_m_per_s2 * max(segment.end_m - g[0], 0.0))
+        g[1] = min(g[1], brake, max(g[1] - segment.contact_decel_m_per_s2 * dt, target))
         g[0] = min(g[0] + g[1] * dt, max(segment.end_m, g[0]))
 
     def _adopt(self, k: float) -> None:
@@ -885,6 +893,10 @@ class FPController:
         if segment is None:
             return self.x_ref, 0.0, 0.0
         if self._guarded is not None and segment is self._guard_seg:
+            # the deceleration to the contact speed is fed forward; the taper's and the
+            # brake's changes are not: the taper follows the force, and as an acceleration
+            # it would carry the force noise into the effort (stiff_spring at 100 um/s:
+            # 16 of 20 runs in the bars with it, 19 without)
             x, v = self._guarded
             return x, v, (-segment.contact_decel_m_per_s2 if v > segment.contact_speed_m_per_s
                           else 0.0)

@@ -393,9 +393,11 @@ def scheduled_estimates(p: Any, object_stiffness_n_per_m: float) -> list[float]:
     ke = object_stiffness_n_per_m
     # with no accepted estimate, on an object stiffer than the design, the law may be
     # scheduled anywhere from the design stiffness up to the object's
-    # (FPController._schedule_on_interval)
-    extra = (p.impedance_design_stiffness_n_per_m,) if \
-        ke > p.impedance_design_stiffness_n_per_m else ()
+    # (FPController._schedule_on_interval): the design and, where it lies below ke / f, the
+    # geometric mean of the two (the gap is not otherwise checked: the radius is taken to
+    # move monotonically in between)
+    k0 = p.impedance_design_stiffness_n_per_m
+    extra = ((k0,) if ke > k0 else ()) + ((math.sqrt(k0 * ke / f),) if ke / f > k0 else ())
     return sorted({min(max(v, lo), hi) for v in (ke / f, ke, ke * f) + extra})
 
 

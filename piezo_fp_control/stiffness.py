@@ -61,7 +61,7 @@ class StiffnessEstimator:
     def clear(self) -> None:
         """Start a new window (the accepted estimate is kept)."""
         self._x0 = self._f0 = None
-        self.last: tuple[float, float] | None = None   # the latest (slope, se), even refused
+        self.last: tuple[float, float] | None = None   # this sample's (slope, se), even refused
         self._w = self._w2 = self._sx = self._sf = self._sxx = self._sxf = self._sff = 0.0
 
     def update(self, x_m: float, f_n: float, dt_s: float) -> float | None:
@@ -88,11 +88,13 @@ class StiffnessEstimator:
             return None
         var_x = self._sxx / w - (self._sx / w) ** 2
         if var_x <= 0.0:
+            self.last = None
             return None
         cov = self._sxf / w - (self._sx / w) * (self._sf / w)
         var_f = self._sff / w - (self._sf / w) ** 2
         slope = cov / var_x
         if slope <= 0.0:
+            self.last = None
             return None
         resid = max(var_f - slope * cov, 0.0)
         # n_eff - 2: two parameters fitted (slope and intercept)

@@ -12,7 +12,7 @@ import dataclasses
 import math
 
 __all__ = ['Move', 'HoldPosition', 'ForceProfile', 'ForceUnload', 'HermiteSpline', 'RetractPlan',
-           'CONTACT_SPEED_FLOOR']
+           'CONTACT_SPEED_FLOOR', 'CONTACT_TAPER_ALLOWANCE_S']
 
 
 @dataclasses.dataclass(frozen=True)
@@ -30,6 +30,12 @@ class HoldPosition:
 #: than the force law's design, the guard slows from the contact speed towards it as the force
 #: nears the switch (:meth:`.FPController._guard_contact`).
 CONTACT_SPEED_FLOOR = 0.25
+
+#: What the taper may add to a guarded approach's time (s): it acts only from the touch to
+#: F_P2F on an object judged stiffer than the force law's design stiffness, 2 um with the
+#: defaults (10 mN on 5 kN/m), at no less than 5 um/s: 0.4 s at most. A taper that took
+#: longer would end in a "no contact" abort and a retraction, never in pressing harder.
+CONTACT_TAPER_ALLOWANCE_S = 1.0
 
 @dataclasses.dataclass(frozen=True)
 class Move:
@@ -86,15 +92,17 @@ class Move:
 
     @property
     def deadline_s(self) -> float:
-        """When the move has arrived at the latest: at ``t0_s + duration_s``, or, guarded,
-        as if all of it went at the guard's lowest speed, :data:`CONTACT_SPEED_FLOOR` of the
-        contact speed (a bound: the guard may start anywhere).
+        """When the move has arrived at the latest: at ``t0_s + duration_s``; guarded, as if
+        all of it went at the contact speed (a bound: the guard may start anywhere), plus
+        :data:`CONTACT_TAPER_ALLOWANCE_S` for the taper on a stiff object.
         """
         end = self.t0_s + self.duration_s
-        v_min = CONTACT_SPEED_FLOOR * self.contact_speed_m_per_s
-        if v_min <= 0.0 or v_min >= self.speed_m_per_s:
+        v_c = self.contact_speed_m_per_s
+        if v_c <= 0.0:
             return end
-        return end + abs(self.end_m - self.start_m) / v_min
+        if v_c < self.speed_m_per_s:
+            end += abs(self.end_m - self.start_m) / v_c
+        return end + CONTACT_TAPER_ALLOWANCE_S
 
     def evaluate(self, t: float) -> tuple[float, float, float]:
         """(position m, velocity m/s, acceleration m/s^2) at time ``t``."""

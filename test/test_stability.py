@@ -240,11 +240,17 @@ def test_the_schedule_is_checked_on_estimates_a_factor_off():
         est = st.scheduled_estimates(DEFAULT, ke)
         lo, hi = DEFAULT.object_stiffness_min_n_per_m, DEFAULT.object_stiffness_max_n_per_m
         k0 = DEFAULT.impedance_design_stiffness_n_per_m
-        clip = [min(max(v, lo), hi) for v in (ke / st.SCHEDULE_ERROR_FACTOR, ke,
-                                              ke * st.SCHEDULE_ERROR_FACTOR)]
-        # a factor either side, and on a stiffer object than the design the design itself
-        # (the lower end of a slope's interval, FPController._schedule_on_interval)
-        assert est == sorted(set(clip + ([k0] if ke > k0 else [])))
+        f = st.SCHEDULE_ERROR_FACTOR
+        # a factor either side of the object (clipped to the range) ...
+        for v in (ke / f, ke, ke * f):
+            assert min(max(v, lo), hi) in est
+        # ... and on an object stiffer than the design, every schedule the lower end of a
+        # refused slope can give (FPController._schedule_on_interval: k0 .. ke) lies within
+        # a factor f of a checked one: no checked neighbours more than f apart
+        if ke > k0:
+            span = [v for v in est if k0 <= v <= ke]
+            assert span[0] == k0 and span[-1] == min(ke, hi)
+            assert all(b / a <= f * (1 + 1e-12) for a, b in zip(span, span[1:]))
     # scheduled on the object itself, the impedance has its design poles on any object: about
     # the same spectral radius on each (to the stage's compliance K/(K + k_e), which the
     # cancellation's filter leaves to the sliding mode above 500 rad/s); fixed, it spans more

@@ -10,7 +10,12 @@ from piezo_fp_control.control import ControllerParams, FPController
 from piezo_fp_control.stiffness import StiffnessEstimator
 from piezo_fp_control.supervisor import Mode, Phase
 from piezo_fp_control.task import CellTask, TaskParams
-from piezo_fp_control.trajectory import CONTACT_SPEED_FLOOR, ForceProfile, Move
+from piezo_fp_control.trajectory import (
+    CONTACT_SPEED_FLOOR,
+    CONTACT_TAPER_ALLOWANCE_S,
+    ForceProfile,
+    Move,
+)
 
 DT = 1e-3
 NOISE_N = 1.2e-3          # the Nano17's noise of the simulated stage
@@ -211,7 +216,7 @@ def test_the_guarded_approach_slows_from_the_touch_and_stays_c1():
     np.testing.assert_allclose(dx, v[1: mode.index(Mode.FORCE)] * DT, atol=1e-15)
 
 
-def test_the_guarded_approach_is_off_at_zero_and_below_its_speed():
+def test_the_guard_takes_over_only_from_a_plan_faster_than_it_allows():
     """Off at a contact speed of 0; at the contact speed itself, only an object stiffer than
     the design slows it (the taper), a softer one leaves the plan as it is."""
     for speed, contact_speed, k in ((100e-6, 0.0, 20000.0), (20e-6, 20e-6, 2000.0)):
@@ -227,6 +232,44 @@ def test_the_guarded_approach_is_off_at_zero_and_below_its_speed():
     rows, move = _approach(ctrl, 20e-6, 20000.0, 101e-6, 600, 20e-6)
     v = [r[2] for r in rows if r[3] is Mode.POSITION]
     assert min(v) < 0.7 * 20e-6 and min(v) >= CONTACT_SPEED_FLOOR * 20e-6 - 1e-15
+
+
+def test_the_guard_leaves_a_plan_that_starts_from_rest_in_contact_its_speed():
+    """A move that starts from rest while the tip already touches a soft object (the resume
+    after a pause) accelerates as planned: the guard does not catch and hold a low speed."""
+    ctrl = FPController(ControllerParams())
+    ctrl.reset(100e-6)
+    move = Move(0.0, 100e-6, 200e-6, 20e-6, 1e-3, contact_speed_m_per_s=20e-6,
+                contact_decel_m_per_s2=0.05)
+    seg, x, k = ForceProfile(0.0, 0.015, 0.015), 100e-6, 2000.0     # 6 mN: touching
+    for i in range(800):
+        t = i * DT
+        out = ctrl.step(t, x, k * (x - 97e-6), Phase.APPROACH, move, seg)
+        if ctrl.mode is Mode.FORCE:
+            break
+        assert out.x_ref_m == pytest.approx(move.evaluate(t)[0], abs=1e-15)
+        x = out.x_ref_m
+    assert ctrl.mode is Mode.FORCE
+
+
+def test_the_guard_brakes_to_rest_at_the_end_of_the_plan():
+    """Touched but not switched when the plan ends: the guarded reference comes to rest at
+    the move's end (C1, never past it), as the plan itself does."""
+    rows = []
+    ctrl = FPController(ControllerParams())
+    ctrl.reset(100e-6)
+    move = Move(0.0, 100e-6, 106e-6, 100e-6, 1.0, start_at_speed=True,
+                contact_speed_m_per_s=20e-6, contact_decel_m_per_s2=0.05)
+    seg, x = ForceProfile(0.0, 0.015, 0.015), 100e-6
+    for i in range(1500):
+        out = ctrl.step(i * DT, x, max(2000.0 * (x - 101e-6), 0.0), Phase.APPROACH, move, seg)
+        rows.append((out.x_ref_m, out.v_ref_m_per_s))
+        x = out.x_ref_m
+    assert ctrl.mode is Mode.POSITION        # touched (10 mN at the end), never switched
+    xs, vs = (np.array([r[i] for r in rows]) for i in range(2))
+    assert np.max(xs) <= 106e-6 + 1e-15 and xs[-1] == pytest.approx(106e-6, abs=1e-9)
+    assert vs[-1] == pytest.approx(0.0, abs=1e-9) and np.all(np.diff(vs[200:]) <= 1e-15)
+    np.testing.assert_allclose(np.diff(xs[200:]), vs[201:] * DT, atol=1e-15)
 
 
 def test_the_schedule_changes_the_force_law():
@@ -257,7 +300,7 @@ def test_the_task_plans_the_guard_and_waits_for_it():
         assert move.contact_speed_m_per_s == contact_speed
         plain = move.t0_s + move.duration_s
         assert move.deadline_s == pytest.approx(plain + (
-            p.approach_max_distance_m / (CONTACT_SPEED_FLOOR * contact_speed)
+            p.approach_max_distance_m / contact_speed + CONTACT_TAPER_ALLOWANCE_S
             if contact_speed else 0.0))
         task.step(plain + 1e-3, Mode.POSITION)
         assert (task.phase is Phase.APPROACH) == bool(contact_speed)

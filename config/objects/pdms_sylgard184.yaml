@@ -37,17 +37,18 @@ cell_task:
 # The safety layer (piezo_fp_control/safety.py, README: safety), set for this object and F_d:
 # - force: 1.1 F_d = 110 mN is the bound (the interlock trips at 105 mN, 2 samples in a row:
 #   a reading of 107 mN needs 3.9 sigma of noise on a true 100.8 mN, twice in a row 2e-9);
-#   the controller's soft limit sits at 110 mN, F_d + 10 mN as the paper spring's 160 mN
-#   (the interlock binds). At 107 mN it tripped on one reading two LSBs above F_d
-#   (4 sigma of noise, seed 10 of the sweep);
+#   the controller's soft limit sits at 110 mN, above the interlock's trip as on
+#   agarose_hydrogel (the interlock binds: its ramped retraction acts first; on the paper
+#   spring the soft limit equals the interlock's trip level). At 107 mN it tripped on one
+#   reading two LSBs above F_d (4 sigma of noise, seed 10 of the sweep);
 # - indentation: the contact point is taken at the first reading above 15 mN, which noise
 #   and quantization (1.6 mN + 2.5 sigma) make as early as a true 10.4 mN, 16.4 um into the
 #   object (E0; 20.9 um at a true 15 mN); the relaxed indentation at F_d is 82.5 um, so up to
 #   66.1 um past the seen contact point in a long hold; the limit 70 um (at 65 um the
 #   interlock tripped at the end of a hold, seed 10 at 100 um/s). A force reading that
-#   drifts low is stopped at 86-91 um true indentation: 106-114 mN relaxed (E_inf),
-#   125-134 mN on a fast press (E0) (the creep of a viscoelastic object makes a position
-#   bound looser than on a spring);
+#   drifts low is stopped at 86.4-90.9 um true indentation: 107-116 mN relaxed (E_inf),
+#   126-136 mN on a fast press (E0; 65 um allowed 116-126 mN) (the creep of a viscoelastic
+#   object makes a position bound looser than on a spring);
 # - position: 120 um + 82.5 um = 203 um at most: the default 250 um holds.
 fp_controller:
   ros__parameters:
