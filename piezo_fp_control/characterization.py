@@ -242,6 +242,13 @@ def _memory(t_s: np.ndarray, psi: np.ndarray, tau_s: float) -> np.ndarray:
     return q
 
 
+def _pushing(delta: np.ndarray, force_n: np.ndarray) -> np.ndarray:
+    """An object's force only pushes, and only in contact: ``force_n`` clamped at >= 0 where
+    ``delta > 0``, 0 elsewhere.
+    """
+    return np.where(delta > 0.0, np.maximum(force_n, 0.0), 0.0)
+
+
 def hertz_sls_force(t_s: np.ndarray, delta_m: np.ndarray, e0_pa: float, e_inf_pa: float,
                     tau_s: float, a_coef: float) -> np.ndarray:
     """Force (N) of a Hertz sphere on a standard linear solid for an indentation history
@@ -253,7 +260,7 @@ def hertz_sls_force(t_s: np.ndarray, delta_m: np.ndarray, e0_pa: float, e_inf_pa
     psi = pos * np.sqrt(pos)
     q = _memory(np.asarray(t_s, dtype=float), psi, tau_s)
     f = a_coef * (e_inf_pa * psi + (e0_pa - e_inf_pa) * q)
-    return np.where(delta > 0.0, np.maximum(f, 0.0), 0.0)
+    return _pushing(delta, f)
 
 
 def kelvin_voigt_force(delta_m: np.ndarray, rate_m_per_s: np.ndarray, stiffness_n_per_m: float,
@@ -261,7 +268,7 @@ def kelvin_voigt_force(delta_m: np.ndarray, rate_m_per_s: np.ndarray, stiffness_
     """``k delta + c delta'`` clamped at >= 0, 0 out of contact (N)."""
     delta = np.asarray(delta_m, dtype=float)
     f = stiffness_n_per_m * delta + damping_n_s_per_m * np.asarray(rate_m_per_s)
-    return np.where(delta > 0.0, np.maximum(f, 0.0), 0.0)
+    return _pushing(delta, f)
 
 
 def fit_window(phase: np.ndarray | None, n: int) -> np.ndarray:
@@ -460,8 +467,7 @@ def fit_kelvin_voigt(t_s: np.ndarray, position_m: np.ndarray, force_n: np.ndarra
 
         def force_of(v):
             delta = x - v[0]
-            out = v[1] * delta + v[2] * rate_free + v[3] * rate_forced
-            return np.where(delta > 0.0, np.maximum(out, 0.0), 0.0)
+            return _pushing(delta, v[1] * delta + v[2] * rate_free + v[3] * rate_forced)
 
     return _fit('kelvin_voigt', names, scale, offset, p0, lower, force_of,
                 (t, x, f, phase, w), {})

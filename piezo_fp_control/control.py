@@ -570,9 +570,7 @@ class FPController:
             self._guarded = None                 # another plan, or no approach: it decides
             return
         target = segment.contact_speed_m_per_s
-        last = self.estimator.last
-        if last is not None and \
-                last[0] - 2.0 * last[1] > self.p.impedance_design_stiffness_n_per_m:
+        if self._stiff_lower_end(self.estimator.last) is not None:
             f_sw = self.p.f_p2f_n                    # stiffer than the design: slower near it
             share = (f_sw - self.f_cancel) / (f_sw - self.touch_n)
             target *= min(max(share, CONTACT_SPEED_FLOOR), 1.0)
@@ -616,11 +614,19 @@ class FPController:
         an object softer than ``k_0`` the unscheduled law is slower than designed, not
         noisier, and the loading's first estimate comes within a few samples.)
         """
-        if last is None or not self.p.impedance_scheduling:
-            return
-        lower = last[0] - 2.0 * last[1]
-        if lower > self.p.impedance_design_stiffness_n_per_m:
+        lower = self._stiff_lower_end(last)
+        if lower is not None and self.p.impedance_scheduling:
             self._schedule_on(lower)
+
+    def _stiff_lower_end(self, last: tuple[float, float] | None) -> float | None:
+        """The lower end ``k - 2 se`` of a slope ``last`` = (k, se) if it lies above the
+        design stiffness, else None: the object judged stiffer than the force law's design
+        (the guard's taper and the switch's schedule).
+        """
+        if last is None:
+            return None
+        lower = last[0] - 2.0 * last[1]
+        return lower if lower > self.p.impedance_design_stiffness_n_per_m else None
 
     def _reachable(self, position_m: float, force_n: float, force_segment, fd: float,
                    dt: float) -> None:
