@@ -71,6 +71,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from typing import Any
 
 from .config import check_range
 from .errors import ConfigError
@@ -424,20 +425,21 @@ class FPController:
         self.force_reachable_n = math.nan
         self.unreachable_s = 0.0
         self._phase_prev: Phase | None = None
-        self.f_cancel: float | None = None       # the low-passed force of the cancellation
+        self.f_cancel = 0.0                      # the low-passed force of the cancellation
+        self._f_cancel_fresh = True              # ... which starts at the first sample's
         self._touches = 0
         self._guarded: list[float] | None = None   # [x, v] of the guarded approach
-        self._guard_seg = None
+        self._guard_seg: Any = None         # the plans are duck-typed (.trajectory)
         self.spline: HermiteSpline | None = None
-        self.retract = None
-        self._segment = None
-        self._segment_seen = None
+        self.retract: Any = None
+        self._segment: Any = None
+        self._segment_seen: Any = None
         self.tripped = False
         self.trips = 0
-        self._trip_source = None
-        self._safety_move = None
+        self._trip_source: Any = None
+        self._safety_move: Any = None
         self._from_measured = False
-        self.last_trip = None
+        self.last_trip: tuple[float, float] | None = None
         self.last_u = self.p.nominal_stiffness_n_per_m * position_m
         self._start_effort = start_effort_n
         self.x_ref = position_m
@@ -744,8 +746,10 @@ class FPController:
             self._new_contact()
         self._phase_prev = phase
         tau = p.force_cancel_time_constant_s           # the cancellation's force: low-passed
-        self.f_cancel = force_n if self.f_cancel is None or tau <= 0.0 else \
-            self.f_cancel + dt / (tau + dt) * (force_n - self.f_cancel)
+        if self._f_cancel_fresh or tau <= 0.0:
+            self.f_cancel, self._f_cancel_fresh = force_n, False
+        else:
+            self.f_cancel += dt / (tau + dt) * (force_n - self.f_cancel)
         if phase is Phase.APPROACH or phase is Phase.LOADING:     # (a call a sample saved)
             self._estimate(position_m, force_n, phase, fd_rate, dt)
         if phase is Phase.APPROACH or self._guarded is not None:

@@ -107,7 +107,7 @@ class _Injector:
 
 
 def _in_hold(delay: float = INJECT_AFTER_HOLD_S) -> Callable[[float, Phase], bool]:
-    state = {'hold': None}
+    state: dict[str, float | None] = {'hold': None}
 
     def when(t: float, phase: Phase) -> bool:
         if phase is Phase.HOLD and state['hold'] is None:
@@ -117,7 +117,7 @@ def _in_hold(delay: float = INJECT_AFTER_HOLD_S) -> Callable[[float, Phase], boo
 
 
 def _in_phase(target: Phase, delay: float = 0.0) -> Callable[[float, Phase], bool]:
-    state = {'at': None}
+    state: dict[str, float | None] = {'at': None}
 
     def when(t: float, phase: Phase) -> bool:
         if phase is target and state['at'] is None:

@@ -31,6 +31,7 @@ import math
 from typing import Sequence
 
 import numpy as np
+from numpy.typing import ArrayLike
 import yaml
 
 from .errors import ConfigError, IdentificationError
@@ -42,7 +43,7 @@ __all__ = [
 ]
 
 
-def play_operator(x: Sequence[float], r: float, z0: float | None = None) -> np.ndarray:
+def play_operator(x: ArrayLike, r: float, z0: float | None = None) -> np.ndarray:
     """Output of the play (backlash) operator of threshold ``r`` for a discrete input sequence.
 
     ``z_k = max(x_k - r, min(x_k + r, z_{k-1}))``, with ``z_{-1} = z0`` (default ``x_0``).
@@ -66,7 +67,7 @@ class PlayBank:
     twice as fast as NumPy calls); :meth:`run` is the vectorised path for whole sequences.
     """
 
-    def __init__(self, thresholds: Sequence[float], state: Sequence[float] | float = 0.0):
+    def __init__(self, thresholds: ArrayLike, state: ArrayLike | float = 0.0):
         self.r = np.asarray(thresholds, dtype=float)
         if self.r.ndim != 1 or np.any(self.r < 0) or not np.all(np.isfinite(self.r)):
             raise ValueError('thresholds must be a 1-D array of finite values >= 0')
@@ -80,7 +81,7 @@ class PlayBank:
         """Operator outputs (a copy)."""
         return np.array(self._z)
 
-    def set_state(self, state: Sequence[float] | float) -> None:
+    def set_state(self, state: ArrayLike | float) -> None:
         """Set every operator's output (a scalar sets them all)."""
         self._z = np.broadcast_to(np.asarray(state, dtype=float), self.r.shape).tolist()
 
@@ -93,7 +94,7 @@ class PlayBank:
         the call) is left as it was, so a caller may keep it without copying it.
         """
         total = 0.0
-        z = []
+        z: list[float] = []
         append = z.append
         for r, zi, w in zip(self._r, self._z, weights):
             lo = x - r
@@ -108,7 +109,7 @@ class PlayBank:
         self._z = z
         return total
 
-    def run(self, x: Sequence[float]) -> np.ndarray:
+    def run(self, x: ArrayLike) -> np.ndarray:
         """Outputs for a whole sequence, shape ``(len(x), n)``; the state advances."""
         x = np.asarray(x, dtype=float)
         out = np.empty((x.size, self.r.size))
@@ -186,7 +187,7 @@ class DeadZoneMap:
     the same kind with breakpoints ``S(d_k)`` and slopes ``1 / s_k``.
     """
 
-    def __init__(self, breakpoints: Sequence[float], slopes: Sequence[float]):
+    def __init__(self, breakpoints: ArrayLike, slopes: ArrayLike):
         self.d = np.asarray(breakpoints, dtype=float)
         self.s = np.asarray(slopes, dtype=float)
         if self.s.size != self.d.size + 1:
@@ -264,7 +265,7 @@ class ModifiedPI:
         self.v = v
         return float(self.shape(h))
 
-    def run(self, v: Sequence[float]) -> np.ndarray:
+    def run(self, v: ArrayLike) -> np.ndarray:
         """Displacements for a voltage sequence; the state advances."""
         v = np.asarray(v, dtype=float)
         z = self.bank.run(v)
@@ -338,7 +339,7 @@ class InverseModifiedPI:
         fs[0] = v
         self.reset_from_state(fs)
 
-    def run(self, y: Sequence[float]) -> np.ndarray:
+    def run(self, y: ArrayLike) -> np.ndarray:
         """Voltages for a sequence of displacements; the state advances."""
         y = np.asarray(y, dtype=float)
         q = self.shape_inv(y) - self._offset
@@ -348,15 +349,16 @@ class InverseModifiedPI:
         return self._w0 * q + z @ self.inv.weights[1:]
 
 
-def homed_memory(thresholds: Sequence[float], v_min: float, v_max: float,
-                 history: Sequence[float]) -> np.ndarray:
+def homed_memory(thresholds: ArrayLike, v_min: float, v_max: float,
+                 history: ArrayLike) -> np.ndarray:
     """The play operators' outputs after the power-up homing (a ramp from ``v_min`` to
     ``v_max``: touching the top wipes the memory out) followed by the voltages ``history``.
     ``thresholds`` without the identity operator's 0.
     """
     bank = PlayBank(thresholds, v_min)
     bank.step(v_max)
-    if len(history):
+    history = np.asarray(history, dtype=float)
+    if history.size:
         bank.run(history)
     return bank.z
 
@@ -381,9 +383,9 @@ class IdentificationResult:
     n_samples: int
 
 
-def identify(v: Sequence[float], y: Sequence[float], v_min: float, v_max: float,
+def identify(v: ArrayLike, y: ArrayLike, v_min: float, v_max: float,
              n_play: int = 12, n_deadzone: int = 6, v0: float | None = None,
-             min_slope: float = 0.05, z0: Sequence[float] | None = None
+             min_slope: float = 0.05, z0: ArrayLike | None = None
              ) -> IdentificationResult:
     """Fit a :class:`ModifiedPI` to measured (voltage, displacement) samples.
 

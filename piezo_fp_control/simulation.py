@@ -343,7 +343,7 @@ def run_experiment(cfg: SimConfig, model: ModifiedPI,
                  tp.approach_speed_m_per_s + tp.loading_s + tp.contact_dwell_s + tp.hold_s
                  + tp.unloading_s + tp.unload_timeout_s + 2 * tp.approach_max_distance_m /
                  tp.retract_speed_m_per_s + tp.final_settle_s + 2.0) / dt)
-    rows = []
+    rows: list[tuple] = []
     append = rows.append
     mode = Mode.POSITION
     t_switch = x_switch = None
@@ -384,7 +384,7 @@ def run_experiment(cfg: SimConfig, model: ModifiedPI,
             seen_counts, seen_signature = counts, signature
         if out.fault and not fault_seen:         # as cell_task hears of it (the code)
             fault_seen = True
-            task.on_fault(t, fault_reason(out.fault), out.x_ref_m)
+            task.on_fault(t, fault_reason(out.fault) or 'fault', out.x_ref_m)
         limited = (t, out.drive_limited_s, f_in)
         reach = (t, out.unreachable_s, out.force_reachable_n, out.stiffness_n_per_m)
         if out.switched:
@@ -411,7 +411,7 @@ def run_experiment(cfg: SimConfig, model: ModifiedPI,
         if progress and k % report_every == 0:
             progress(t, n_max * dt)
     wall = time.perf_counter() - wall0
-    table = np.array(rows, dtype=float)
+    table = np.array(rows, dtype=np.float64)
     series = {name: table[:, i].copy() for i, name in enumerate(SERIES_FIELDS)}
     series['phase'] = phase_series(series['t_s'], task.events)
     summary = compute_summary(series, cfg.controller.f_p2f_n, tp.desired_force_n, dt)

@@ -60,7 +60,8 @@ class StiffnessEstimator:
 
     def clear(self) -> None:
         """Start a new window (the accepted estimate is kept)."""
-        self._x0 = self._f0 = None
+        self._x0: float | None = None         # the window's first sample (its origin)
+        self._f0 = 0.0
         self.last: tuple[float, float] | None = None   # this sample's (slope, se), even refused
         self._w = self._w2 = self._sx = self._sf = self._sxx = self._sxf = self._sff = 0.0
 

@@ -28,6 +28,7 @@ The sequencer reacts to mode changes (the controller's switches) and hands out r
 from __future__ import annotations
 
 import dataclasses
+from typing import Any
 
 from .config import check_range
 from .errors import ConfigError
@@ -93,8 +94,9 @@ class CellTask:
         params.validate()
         self.p = params
         self.phase = Phase.IDLE
-        self.position_segment = None
-        self.force_segment = ForceProfile(0.0, params.f_p2f_n, params.f_p2f_n)
+        self.position_segment: Any = None        # a plan of .trajectory (duck-typed)
+        self.force_segment: ForceProfile | ForceUnload = ForceProfile(0.0, params.f_p2f_n,
+                                                                      params.f_p2f_n)
         self.start_m = 0.0
         self.t_phase = 0.0
         self.cycles_done = 0
@@ -119,7 +121,7 @@ class CellTask:
         self.start_m = position_m
         self._last_mode = Mode.POSITION
         self.outcome = self._reason = self._paused_at = None
-        self.faults_seen: list[str] = []
+        self.faults_seen = []
         self._enter(Phase.APPROACH, t)
         self.position_segment = self._approach_move(t + p.settle_s, position_m)
         self.force_segment = ForceProfile(t, p.f_p2f_n, p.f_p2f_n)

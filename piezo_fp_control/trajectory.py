@@ -59,11 +59,14 @@ class Move:
     start_at_speed: bool = False
     contact_speed_m_per_s: float = 0.0
     contact_decel_m_per_s2: float = 0.0
+    #: the profile's times and distances, computed once (not at every sample)
+    _shape: tuple[float, float, float, float, float] = dataclasses.field(
+        init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         if not (self.speed_m_per_s > 0 and self.accel_m_per_s2 > 0):
             raise ValueError('speed and acceleration must be > 0')
-        object.__setattr__(self, '_shape', self._profile())   # once, not at every sample
+        object.__setattr__(self, '_shape', self._profile())
 
     def _profile(self) -> tuple[float, float, float, float, float]:
         dist = abs(self.end_m - self.start_m)
@@ -198,6 +201,8 @@ class ForceUnload:
     from_n: float
     to_n: float
     unload_s: float
+    _before: ForceProfile = dataclasses.field(init=False, repr=False, compare=False)
+    _after: ForceProfile = dataclasses.field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         object.__setattr__(self, '_before', ForceProfile(self.t0_s, self.f0_n, self.f1_n,
@@ -206,8 +211,8 @@ class ForceUnload:
                                                         0.0, self.unload_s))
 
     @classmethod
-    def cutting(cls, profile: ForceProfile, cut_s: float, from_n: float, to_n: float,
-                unload_s: float) -> ForceUnload:
+    def cutting(cls, profile: ForceProfile | ForceUnload, cut_s: float, from_n: float,
+                to_n: float, unload_s: float) -> ForceUnload:
         """``profile`` until ``cut_s``, then down from ``from_n`` to ``to_n``."""
         return cls(profile.t0_s, profile.f0_n, profile.f1_n, profile.dwell_s, profile.ramp_s,
                    cut_s, from_n, to_n, unload_s)
