@@ -1,10 +1,27 @@
-"""ament_python package piezo_fp_control."""
+"""ament_python package piezo_fp_control.
+
+``PIEZO_FP_CONTROL_COMPILE=1`` in the environment compiles the modules of the core's
+per-sample path with mypyc (needs mypy and a C compiler; scripts/setup_venv.sh does it): the
+same source, the same results bit for bit, about 3x faster. Without it (the default, and
+what ``colcon build`` does) the package is pure Python.
+"""
 
 from glob import glob
+import os
 
 from setuptools import find_packages, setup
 
 package_name = 'piezo_fp_control'
+
+#: The core's modules on the per-sample path, compiled on request (README, "Speed").
+COMPILED_MODULES = ('compensator', 'control', 'hysteresis', 'plant', 'safety', 'simulation',
+                    'stiffness', 'supervisor', 'task', 'trajectory')
+
+ext_modules = []
+if os.environ.get('PIEZO_FP_CONTROL_COMPILE') == '1':
+    from mypyc.build import mypycify
+    ext_modules = mypycify([f'{package_name}/{m}.py' for m in COMPILED_MODULES],
+                           opt_level='3')
 
 setup(
     name=package_name,
@@ -18,7 +35,8 @@ setup(
     ],
     install_requires=['setuptools', 'numpy', 'scipy', 'pyyaml', 'tqdm', 'rosbags', 'mcap',
                       'matplotlib'],
-    zip_safe=True,
+    ext_modules=ext_modules,
+    zip_safe=not ext_modules,
     maintainer='piezo_fp_control developers',
     maintainer_email='piezo-fp-control@example.org',
     description='Smooth force-position switching control of a piezoelectric micropositioning '

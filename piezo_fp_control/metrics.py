@@ -181,7 +181,7 @@ def compute_summary(s: Mapping[str, np.ndarray], f_p2f_n: float, f_d_n: float,
 
     sw = np.flatnonzero(np.diff(mode) != 0) + 1
     out['mode_switches'] = int(sw.size)
-    p2f = [k for k in sw if mode[k] == Mode.FORCE]
+    p2f = [int(k) for k in sw if mode[k] == Mode.FORCE]
     if p2f:
         dwell = contact_dwell(f_ref, mode, p2f[0])
         for suffix, force in (('', f_true), ('_measured', f_meas)):

@@ -108,6 +108,19 @@ def fault_reason(code: int) -> str | None:
     return FAULT_CODES.get(int(code), f'fault {int(code)}')
 
 
+#: The guard's and the interlock's fields that loosen it when raised, and when lowered
+#: (module constants: a class attribute of a dataclass would become a field once compiled)
+_GUARD_LOOSER = (
+    ('plausible_force_max_n', 'plausible_position_max_m', 'force_jump_limit_n',
+     'position_jump_limit_m', 'max_rejected_samples', 'force_stuck_samples',
+     'force_stuck_motion_m', 'contact_force_n', 'max_indentation_m'),
+    ('plausible_position_min_m',))
+_INTERLOCK_LOOSER = (
+    ('force_limit_n', 'force_trip_samples', 'position_limit_m', 'slew_rate_v_per_s',
+     'command_step_limit_v', 'max_refused_commands', 'safe_voltage_v'),
+    ('force_trip_margin_n', 'fallback_slew_v_per_s'))
+
+
 def _loosened(old, new, looser_if_higher: tuple[str, ...], looser_if_lower: tuple[str, ...]
               ) -> list[str]:
     out = [n for n in looser_if_higher if getattr(new, n) > getattr(old, n)]
@@ -130,11 +143,6 @@ class GuardParams:
     contact_force_n: float = 0.015
     max_indentation_m: float = 60e-6
 
-    _HIGHER = ('plausible_force_max_n', 'plausible_position_max_m', 'force_jump_limit_n',
-               'position_jump_limit_m', 'max_rejected_samples', 'force_stuck_samples',
-               'force_stuck_motion_m', 'contact_force_n', 'max_indentation_m')
-    _LOWER = ('plausible_position_min_m',)
-
     def validate(self) -> None:
         """Raise :class:`ConfigError` naming the first field out of range."""
         for name in ('plausible_force_max_n', 'force_jump_limit_n', 'position_jump_limit_m',
@@ -151,7 +159,7 @@ class GuardParams:
 
     def loosened(self, new: GuardParams) -> list[str]:
         """The fields that ``new`` makes less strict than these settings."""
-        return _loosened(self, new, self._HIGHER, self._LOWER)
+        return _loosened(self, new, *_GUARD_LOOSER)
 
 
 class SensorGuard:
@@ -274,10 +282,6 @@ class InterlockParams:
     safe_voltage_v: float = 10.0
     fallback_slew_v_per_s: float = 50.0
 
-    _HIGHER = ('force_limit_n', 'force_trip_samples', 'position_limit_m', 'slew_rate_v_per_s',
-               'command_step_limit_v', 'max_refused_commands', 'safe_voltage_v')
-    _LOWER = ('force_trip_margin_n', 'fallback_slew_v_per_s')
-
     def validate(self) -> None:
         """Raise :class:`ConfigError` naming the first field out of range (the safe voltage
         is checked against the drive range by :class:`Interlock`).
@@ -297,7 +301,7 @@ class InterlockParams:
 
     def loosened(self, new: InterlockParams) -> list[str]:
         """The fields that ``new`` makes less strict than these settings."""
-        return _loosened(self, new, self._HIGHER, self._LOWER)
+        return _loosened(self, new, *_INTERLOCK_LOOSER)
 
 
 class Interlock:

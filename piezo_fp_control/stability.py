@@ -402,7 +402,8 @@ def scheduled_estimates(p: Any, object_stiffness_n_per_m: float) -> list[float]:
 
 
 def _analyse(p: Any) -> StabilityReport:
-    cases, matrices = [], []
+    cases: list[tuple[str, str, float, float | None, float | None]] = []
+    matrices: list[np.ndarray] = []
     stiffnesses = object_stiffnesses(p)
     scheduling = getattr(p, 'impedance_scheduling', False)
     for plant in uncertainty_set(p):
@@ -423,13 +424,13 @@ def _analyse(p: Any) -> StabilityReport:
     n = max(a.shape[0] for a in matrices)               # the force loop's filter state: the
     stack = np.array([np.pad(a, (0, n - a.shape[0])) for a in matrices])   # rest get a 0
     if np.all(np.isfinite(stack)):
-        radii = np.max(np.abs(np.linalg.eigvals(stack)), axis=1)
+        radii = np.max(np.abs(np.linalg.eigvals(stack)), axis=1).tolist()
     else:
         radii = [spectral_radius(a) for a in matrices]
     worst: dict[str, LoopResult] = {}
-    for (law, name, d, ke, kh), r in zip(cases, radii):
+    for (law, name, delay, k_object, k_sched), r in zip(cases, radii):
         if law not in worst or r > worst[law].radius:
-            worst[law] = LoopResult(law, name, d, ke, float(r), kh)
+            worst[law] = LoopResult(law, name, delay, k_object, float(r), k_sched)
     return StabilityReport(radius_bound(p.control_rate_hz), worst['position'], worst['force'],
                            worst.get('force before the estimate'))
 

@@ -27,6 +27,34 @@ if [ ! -f "$stamp" ] || [ "$req" -nt "$stamp" ] || [ "$pins" -nt "$stamp" ]; the
   pip_quiet -c "$pins" -r "$req"
   touch "$stamp"
 fi
-echo "[setup] installing piezo_fp_control from $ROOT"
-pip_quiet --no-deps --no-build-isolation --force-reinstall "$ROOT"
-"$VENV/bin/python" -c 'import piezo_fp_control' 
+# The package, with the core's per-sample modules compiled by mypyc (setup.py; about 3x
+# faster, the same results bit for bit) unless PIEZO_FP_CONTROL_COMPILE=0; pure Python if
+# compiling fails. Reinstalled only when its files (or that choice) changed: the stamp holds
+# their hash. The tests import the source tree itself (test/conftest.py): pure Python.
+want="${PIEZO_FP_CONTROL_COMPILE:-1}"
+pkg_stamp="$VENV/.package-installed"
+tree_hash="$(cd "$ROOT" && find piezo_fp_control config resource setup.py setup.cfg package.xml \
+  -type f ! -path '*/__pycache__/*' ! -name '*.so' ! -name '*.pyc' -print0 | sort -z \
+  | xargs -0 sha256sum | sha256sum | cut -d' ' -f1)-compile-$want"
+if [ -f "$pkg_stamp" ] && [ "$(cat "$pkg_stamp")" = "$tree_hash" ] \
+    && "$VENV/bin/python" -c 'import piezo_fp_control' 2>/dev/null; then
+  echo "[setup] piezo_fp_control is installed and up to date"
+else
+  rm -f "$pkg_stamp"
+  if [ "$want" = 1 ]; then
+    echo "[setup] installing piezo_fp_control from $ROOT, the core compiled by mypyc (~1 min)"
+    if ! (cd "$ROOT" && export PIEZO_FP_CONTROL_COMPILE=1 \
+          && pip_quiet --no-deps --no-build-isolation --force-reinstall "$ROOT"); then
+      echo "[setup] WARNING: compiling the core failed; installing it as pure Python (slower)"
+      want=0
+      tree_hash="${tree_hash%-compile-1}-compile-0"
+    fi
+  fi
+  if [ "$want" != 1 ]; then
+    echo "[setup] installing piezo_fp_control from $ROOT (pure Python)"
+    (export PIEZO_FP_CONTROL_COMPILE=0 \
+      && pip_quiet --no-deps --no-build-isolation --force-reinstall "$ROOT")
+  fi
+  "$VENV/bin/python" -c 'import piezo_fp_control'
+  echo "$tree_hash" > "$pkg_stamp"
+fi
