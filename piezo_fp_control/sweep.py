@@ -33,7 +33,7 @@ from typing import Any, Callable, Iterable, Mapping, Sequence
 import numpy as np
 
 from .errors import ConfigError
-from .hysteresis import model_from_params
+from .hysteresis import model_from_params, model_params
 from .metrics import figure_failures
 from .plant import StageParams
 from .simulation import (
@@ -200,16 +200,40 @@ def _model(cfg: SimConfig, weights_file: str | None):
     return None
 
 
-def _identify_job(job: tuple) -> tuple:
-    key, cfg = job
+#: The jobs of the present pool, inherited by its workers (forked), which get only an index:
+#: the core's objects are not pickled, since compiled by mypyc (setup.py) its frozen
+#: dataclasses cannot be unpickled. A worker sends back plain data: the model's parameters
+#: (:func:`.model_params`) and the row of a cycle.
+_JOBS: list = []
+
+
+def _identify_job(index: int) -> tuple:
+    key, cfg = _JOBS[index]
     result, _, _ = run_identification(cfg.stage, cfg.identify)
-    return key, result.model
+    return index, model_params(result.model)
 
 
-def _cycle_job(job: tuple) -> dict:
-    run, cfg, model = job
+def _cycle_job(index: int) -> tuple[int, dict]:
+    run, cfg, model = _JOBS[index]
     series, summary = run_experiment(cfg, model)
-    return run_row(run, summary, cfg.task.desired_force_n, fit_coverage(series, cfg))
+    return index, run_row(run, summary, cfg.task.desired_force_n, fit_coverage(series, cfg))
+
+
+def _each(jobs: list, worker: Callable[[int], tuple], n_workers: int) -> Iterable[tuple]:
+    """``worker(i)`` for every job, in a pool of ``n_workers`` forked after ``_JOBS`` was set
+    (in this process for one), as they finish.
+    """
+    global _JOBS
+    _JOBS = jobs
+    pool = multiprocessing.get_context('fork').Pool(min(n_workers, len(jobs))) \
+        if n_workers > 1 and len(jobs) > 1 else None
+    try:
+        yield from (pool.imap_unordered if pool is not None else map)(worker, range(len(jobs)))
+    finally:
+        if pool is not None:
+            pool.terminate()
+            pool.join()
+        _JOBS = []
 
 
 def run_sweep(runs: Sequence[SweepRun], files: Sequence[str] | None = None,
@@ -236,31 +260,20 @@ def run_sweep(runs: Sequence[SweepRun], files: Sequence[str] | None = None,
     done = 0
     jobs = max(1, min(jobs or os.cpu_count() or 1, total))
     rows: list[dict | None] = [None] * len(runs)
-    pool = multiprocessing.Pool(jobs) if jobs > 1 else None
-    try:
-        imap = pool.imap_unordered if pool is not None else map
-        for key, model in imap(_identify_job, list(todo.items())):
-            models[key] = model
-            done += 1
-            if progress:
-                progress(done, total)
-        cycle_jobs = [(i, (run, cfg, models[key]))
-                      for i, (run, cfg, key) in enumerate(zip(runs, configs, keys))]
-        for i, row in imap(_indexed_cycle_job, cycle_jobs):
-            rows[i] = row
-            done += 1
-            if progress:
-                progress(done, total)
-    finally:
-        if pool is not None:
-            pool.terminate()
-            pool.join()
+    ident = list(todo.items())
+    for i, params in _each(ident, _identify_job, jobs):
+        key, cfg = ident[i]
+        models[key] = model_from_params(params, v0=cfg.stage.v_min_v)
+        done += 1
+        if progress:
+            progress(done, total)
+    cycles = [(run, cfg, models[key]) for run, cfg, key in zip(runs, configs, keys)]
+    for i, row in _each(cycles, _cycle_job, jobs):
+        rows[i] = row
+        done += 1
+        if progress:
+            progress(done, total)
     return rows
-
-
-def _indexed_cycle_job(job: tuple) -> tuple[int, dict]:
-    index, inner = job
-    return index, _cycle_job(inner)
 
 
 #: Columns of the table (``sweep.csv``): one row per preset and speed, over the seeds.
