@@ -71,7 +71,7 @@ class PlayBank:
         self.r = np.asarray(thresholds, dtype=float)
         if self.r.ndim != 1 or np.any(self.r < 0) or not np.all(np.isfinite(self.r)):
             raise ValueError('thresholds must be a 1-D array of finite values >= 0')
-        self._r = self.r.tolist()
+        self._r: list[float] = self.r.tolist()
         self._no_weights = [0.0] * len(self._r)
         self._z: list[float] = []
         self.set_state(state)
@@ -87,16 +87,24 @@ class PlayBank:
 
     def step(self, x: float, weights: Sequence[float] | None = None) -> float:
         """Advance with one input sample; returns ``sum(weights * z)`` (0 without weights)."""
-        return self.advance(x, self._no_weights if weights is None else weights)
+        w = self._no_weights if weights is None else \
+            weights if isinstance(weights, list) else [float(v) for v in weights]
+        return self.advance(x, w)
 
-    def advance(self, x: float, weights: Sequence[float]) -> float:
-        """:meth:`step` with weights, into a new state list: the previous one (``_z`` before
-        the call) is left as it was, so a caller may keep it without copying it.
+    def advance(self, x: float, weights: list[float]) -> float:
+        """:meth:`step` with a list of weights (one per operator), into a new state list: the
+        previous one (``_z`` before the call) is left as it was, so a caller may keep it
+        without copying it. Written with typed locals and indices: compiled (setup.py), it
+        runs on machine doubles.
         """
         total = 0.0
-        z: list[float] = []
-        append = z.append
-        for r, zi, w in zip(self._r, self._z, weights):
+        rs = self._r
+        zs = self._z
+        n = len(rs)
+        z: list[float] = [0.0] * n
+        for i in range(n):
+            r: float = rs[i]
+            zi: float = zs[i]
             lo = x - r
             if zi < lo:
                 zi = lo
@@ -104,8 +112,8 @@ class PlayBank:
                 hi = x + r
                 if zi > hi:
                     zi = hi
-            append(zi)
-            total += w * zi
+            z[i] = zi
+            total += weights[i] * zi
         self._z = z
         return total
 
@@ -197,19 +205,26 @@ class DeadZoneMap:
         if np.any(self.s <= 0) or not np.all(np.isfinite(self.s)):
             raise ValueError('every slope must be finite and > 0 (invertibility)')
         self._ds = np.diff(self.s)
-        self._d_list = self.d.tolist()
-        self._ds_list = self._ds.tolist()
+        self._d_list: list[float] = self.d.tolist()
+        self._ds_list: list[float] = self._ds.tolist()
         self._s0 = float(self.s[0])
+
+    def scalar(self, h: float) -> float:
+        """Apply to one number (the per-sample path)."""
+        out = self._s0 * h
+        d = self._d_list
+        ds = self._ds_list
+        for k in range(len(d)):
+            dk: float = d[k]
+            if not h > dk:              # the breakpoints increase: no later one counts
+                break
+            out += ds[k] * (h - dk)
+        return out
 
     def __call__(self, h):
         """Apply to a scalar or an array."""
         if isinstance(h, float) or np.ndim(h) == 0:
-            out = self._s0 * h
-            for dk, dsk in zip(self._d_list, self._ds_list):
-                if not h > dk:          # the breakpoints increase: no later one counts
-                    break
-                out += dsk * (h - dk)
-            return out
+            return self.scalar(float(h))
         h = np.asarray(h, dtype=float)
         return self._s0 * h + np.maximum(h[..., None] - self.d, 0.0) @ self._ds
 
@@ -297,7 +312,7 @@ class InverseModifiedPI:
         self.inv = model.pi.inverse()
         self.bank = PlayBank(self.inv.thresholds[1:], 0.0)
         self._w0 = float(self.inv.weights[0])
-        self._w = self.inv.weights[1:].tolist()
+        self._w: list[float] = self.inv.weights[1:].tolist()
         self._offset = float(model.pi.offset)
         self.reset_from_state(model.state() if state is None else state)
 
@@ -316,7 +331,7 @@ class InverseModifiedPI:
 
     def step(self, y: float) -> float:
         """Voltage that produces displacement ``y`` (m), given the history."""
-        q = self.shape_inv(y) - self._offset
+        q = self.shape_inv.scalar(y) - self._offset
         self._prev_z = self.bank._z             # advance() leaves this list as it is
         self._prev_q = self._q
         self._q = q
