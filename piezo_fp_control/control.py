@@ -359,6 +359,27 @@ class ControlOutput:
     force_reachable_n: float = math.nan
     unreachable_s: float = 0.0
 
+    # written out (the dataclass keeps it): compiled, it is native code, where the generated
+    # one is interpreted (2.5 of the 8 us of a compiled sample went into it)
+    def __init__(self, effort_n: float, mode: Mode, switched: bool, x_ref_m: float,
+                 v_ref_m_per_s: float, f_ref_n: float, s_p: float, s_f: float,
+                 drive_limited_s: float = 0.0, fault: int = 0,
+                 stiffness_n_per_m: float = math.nan, force_reachable_n: float = math.nan,
+                 unreachable_s: float = 0.0) -> None:
+        self.effort_n = effort_n
+        self.mode = mode
+        self.switched = switched
+        self.x_ref_m = x_ref_m
+        self.v_ref_m_per_s = v_ref_m_per_s
+        self.f_ref_n = f_ref_n
+        self.s_p = s_p
+        self.s_f = s_f
+        self.drive_limited_s = drive_limited_s
+        self.fault = fault
+        self.stiffness_n_per_m = stiffness_n_per_m
+        self.force_reachable_n = force_reachable_n
+        self.unreachable_s = unreachable_s
+
 
 class FPController:
     """The switching controller: observer, supervisor, both sliding-mode laws, handover.

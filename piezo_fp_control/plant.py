@@ -222,6 +222,18 @@ class StageOutput:
     true_force_n: float
     hysteresis_m: float
 
+    # written out (the dataclass keeps it): compiled, it is native code, where the generated
+    # one is interpreted (1 us per sample)
+    def __init__(self, position_m: float, force_n: float, true_position_m: float,
+                 true_velocity_m_per_s: float, true_force_n: float,
+                 hysteresis_m: float) -> None:
+        self.position_m = position_m
+        self.force_n = force_n
+        self.true_position_m = true_position_m
+        self.true_velocity_m_per_s = true_velocity_m_per_s
+        self.true_force_n = true_force_n
+        self.hysteresis_m = hysteresis_m
+
 
 class ObjectModel:
     """The object's contact law: the force on the tip from its indentation (history).

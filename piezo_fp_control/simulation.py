@@ -11,6 +11,7 @@ loop uses at each control sample k::
 
 from __future__ import annotations
 
+import array
 import dataclasses
 import glob
 import os
@@ -343,8 +344,8 @@ def run_experiment(cfg: SimConfig, model: ModifiedPI,
                  tp.approach_speed_m_per_s + tp.loading_s + tp.contact_dwell_s + tp.hold_s
                  + tp.unloading_s + tp.unload_timeout_s + 2 * tp.approach_max_distance_m /
                  tp.retract_speed_m_per_s + tp.final_settle_s + 2.0) / dt)
-    rows: list[tuple] = []
-    append = rows.append
+    record = array.array('d')               # the series, row after row (SERIES_FIELDS)
+    append = record.extend
     mode = Mode.POSITION
     t_switch = x_switch = None
     started = False
@@ -411,7 +412,7 @@ def run_experiment(cfg: SimConfig, model: ModifiedPI,
         if progress and k % report_every == 0:
             progress(t, n_max * dt)
     wall = time.perf_counter() - wall0
-    table = np.array(rows, dtype=np.float64)
+    table = np.frombuffer(record, dtype=np.float64).reshape(-1, len(SERIES_FIELDS))
     series = {name: table[:, i].copy() for i, name in enumerate(SERIES_FIELDS)}
     series['phase'] = phase_series(series['t_s'], task.events)
     summary = compute_summary(series, cfg.controller.f_p2f_n, tp.desired_force_n, dt)

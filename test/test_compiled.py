@@ -92,3 +92,21 @@ def test_the_compiled_modules_type_check(monkeypatch):
     paths = [os.path.join('piezo_fp_control', f'{m}.py') for m in _compiled_modules()]
     stdout, stderr, status = mypy.run(['--config-file', 'setup.cfg', *paths])
     assert status == 0, stdout + stderr
+
+
+@pytest.mark.parametrize('cls', ['plant.StageOutput', 'control.ControlOutput'])
+def test_written_out_inits_match_the_dataclass_fields(cls):
+    """The per-sample records write their ``__init__`` out (compiled, it is native code): it
+    takes the dataclass's fields, in order, with their defaults.
+    """
+    import dataclasses
+    import importlib
+    import inspect
+    module, name = cls.split('.')
+    klass = getattr(importlib.import_module(f'piezo_fp_control.{module}'), name)
+    params = list(inspect.signature(klass.__init__).parameters.values())[1:]
+    fields = dataclasses.fields(klass)
+    assert [p.name for p in params] == [f.name for f in fields]
+    for p, f in zip(params, fields):
+        want = inspect.Parameter.empty if f.default is dataclasses.MISSING else f.default
+        assert p.default is want or p.default == want, (p.name, p.default, want)
