@@ -45,9 +45,9 @@ else
     echo "[setup] installing piezo_fp_control from $ROOT, the core compiled by mypyc (~1 min)"
     if ! (cd "$ROOT" && export PIEZO_FP_CONTROL_COMPILE=1 \
           && pip_quiet --no-deps --no-build-isolation --force-reinstall "$ROOT"); then
-      echo "[setup] WARNING: compiling the core failed; installing it as pure Python (slower)"
+      echo "[setup] WARNING: compiling the core failed; installing it as pure Python (slower;"
+      echo "[setup] tried again when the package's files change)"
       want=0
-      tree_hash="${tree_hash%-compile-1}-compile-0"
     fi
   fi
   if [ "$want" != 1 ]; then
