@@ -76,7 +76,7 @@ from typing import Any
 from .config import check_range
 from .errors import ConfigError
 from .safety import fault_code, GuardParams, SensorGuard
-from .stability import check_closed_loop, MODEL_FACTOR
+from .stability import check_closed_loop, MODEL_FACTOR, SCHEDULE_ERROR_FACTOR
 from .stiffness import StiffnessEstimator
 from .supervisor import Mode, Phase, SwitchingSupervisor
 from .trajectory import CONTACT_SPEED_FLOOR, HermiteSpline, Move, RetractPlan
@@ -625,26 +625,39 @@ class FPController:
         self.schedule = k0 / self._k_sched
 
     def _schedule_on_interval(self, last: tuple[float, float] | None) -> None:
-        """At the switch with no accepted estimate: if the latest slope's 95 % interval
-        (``k +- 2 se``) lies above the design stiffness ``k_0``, the law is scheduled on its
-        lower end; otherwise it stays on ``k_0`` (unscheduled). Barring an error of more than
-        2 se, the object is then at least as stiff as the schedule, which is above ``k_0``:
-        the loop lies between the design and the unscheduled law, never faster than with no
-        estimate (it passes less of the sensor's noise) nor slower than designed. Why: a short
-        guarded contact on a stiff object (0.5 um from the touch to F_P2F on 20 kN/m) often
-        leaves the slope's error just above the 20 % an estimate needs, and the contact dwell
-        then ran at the unscheduled law's double pole at 400 rad/s instead of 53.6 rad/s. (On
-        an object softer than ``k_0`` the unscheduled law is slower than designed, not
-        noisier, and the loading's first estimate comes within a few samples.)
+        """At the switch with no accepted estimate, the latest slope ``last`` = (k, se) still
+        bounds the object: barring an error of more than 2 se, ``k_e >= k - 2 se``. The law
+        is scheduled on ``k_h = min(k, f (k - 2 se))`` (``f`` =
+        :data:`.stability.SCHEDULE_ERROR_FACTOR`, 2) when that lies above the design
+        stiffness ``k_0``; otherwise it stays on ``k_0`` (unscheduled).
+
+        Why that value: ``k_h <= f (k - 2 se) <= f k_e``, so the schedule is at most a factor
+        ``f`` above the object, and above ``k_0``: within what the stability check covers for
+        that object (:func:`.stability.scheduled_estimates`: from ``k_0``, or ``k_e / f``, up
+        to ``f k_e``), with the same 2-se confidence the lower end alone gave. It is the
+        point estimate where that is within the bound (a schedule above the object only
+        slows the loop), and never below the lower end. Why schedule at all: a short guarded
+        contact on a stiff object (0.5 um from the touch to F_P2F on 20 kN/m, ~20 samples of
+        a force quantized in 3.1 mN steps) often leaves the slope's error above the 20 % an
+        estimate needs, and the contact dwell then ran at the unscheduled law's double pole
+        at 400 rad/s instead of 53.6 rad/s, its reading dithering between two steps around
+        F_P2F: the true force wandered by +-1 mN (an 8.6 % overshoot on 15 mN). The lower
+        end alone (up to ``e71d174``) left 11.8 +- 3.7 kN/m unscheduled (its lower end
+        4.4 kN/m is below ``k_0``); this schedules it on 8.8 kN/m. (On an object softer than
+        ``k_0`` the unscheduled law is slower than designed, not noisier, and the loading's
+        first estimate comes within a few samples.)
         """
-        lower = self._stiff_lower_end(last)
-        if lower is not None and self.p.impedance_scheduling:
-            self._schedule_on(lower)
+        if last is None or not self.p.impedance_scheduling:
+            return
+        k, se = last
+        k_h = min(k, SCHEDULE_ERROR_FACTOR * (k - 2.0 * se))
+        if k_h > self.p.impedance_design_stiffness_n_per_m:
+            self._schedule_on(k_h)
 
     def _stiff_lower_end(self, last: tuple[float, float] | None) -> float | None:
         """The lower end ``k - 2 se`` of a slope ``last`` = (k, se) if it lies above the
         design stiffness, else None: the object judged stiffer than the force law's design
-        (the guard's taper and the switch's schedule).
+        (the guard's taper).
         """
         if last is None:
             return None

@@ -391,11 +391,11 @@ def scheduled_estimates(p: Any, object_stiffness_n_per_m: float) -> list[float]:
     lo, hi = p.object_stiffness_min_n_per_m, p.object_stiffness_max_n_per_m
     f = SCHEDULE_ERROR_FACTOR
     ke = object_stiffness_n_per_m
-    # with no accepted estimate, on an object stiffer than the design, the law may be
-    # scheduled anywhere from the design stiffness up to the object's
-    # (FPController._schedule_on_interval): the design and, where it lies below ke / f, the
-    # geometric mean of the two (the gap is not otherwise checked: the radius is taken to
-    # move monotonically in between)
+    # with no accepted estimate, the law may be scheduled anywhere from the design stiffness
+    # up to f times the object's (FPController._schedule_on_interval): on an object stiffer
+    # than the design, the design and, where it lies below ke / f, the geometric mean of the
+    # two are checked beside ke / f, ke and f ke (the gaps are not otherwise checked: the
+    # radius is taken to move monotonically in between)
     k0 = p.impedance_design_stiffness_n_per_m
     extra = ((k0,) if ke > k0 else ()) + ((math.sqrt(k0 * ke / f),) if ke / f > k0 else ())
     return sorted({min(max(v, lo), hi) for v in (ke / f, ke, ke * f) + extra})

@@ -11,11 +11,12 @@ of samples, at most ``rel_error_max`` of the slope. Weighted statistics are kept
 first sample of a window (centred sums), so the spread of a few nm on positions of 1e-4 m
 loses nothing to rounding.
 
-Where it is fed (:class:`.FPController`): in the approach, from the first sample whose force
-exceeds a touch level (a third of F_P2F) until the switch, and in the loading ramp while the
-force reference rises. Not in the hold: there the force is held while a viscoelastic object
-creeps, so position moves with no change of force and the slope would read creep as
-softness; the last accepted estimate is kept.
+Where it is fed (:class:`.FPController`): in the approach, each sample whose force exceeds a
+touch level (a third of F_P2F) until the switch (a sample below it, before an estimate was
+accepted, starts the window again), and in the loading ramp while the force reference rises.
+Not in the hold: there the force is held while a viscoelastic object creeps, so position
+moves with no change of force and the slope would read creep as softness; the last accepted
+estimate is kept.
 
 The slope of a stiffening contact (Hertz: ``F ~ d^1.5``, ``dF/dd = 1.5 F / d``) is the local
 tangent over the window, which is what the loop sees; a line through it extrapolated to more

@@ -244,12 +244,12 @@ def test_the_schedule_is_checked_on_estimates_a_factor_off():
         # a factor either side of the object (clipped to the range) ...
         for v in (ke / f, ke, ke * f):
             assert min(max(v, lo), hi) in est
-        # ... and on an object stiffer than the design, every schedule the lower end of a
-        # refused slope can give (FPController._schedule_on_interval: k0 .. ke) lies within
-        # a factor f of a checked one: no checked neighbours more than f apart
+        # ... and on an object stiffer than the design, every schedule a refused slope can
+        # give (FPController._schedule_on_interval: k0 .. f ke) lies within a factor f of a
+        # checked one: no checked neighbours more than f apart
         if ke > k0:
-            span = [v for v in est if k0 <= v <= ke]
-            assert span[0] == k0 and span[-1] == min(ke, hi)
+            span = [v for v in est if k0 <= v <= ke * f]
+            assert span[0] == k0 and span[-1] == min(ke * f, hi)
             assert all(b / a <= f * (1 + 1e-12) for a, b in zip(span, span[1:]))
     # scheduled on the object itself, the impedance has its design poles on any object: about
     # the same spectral radius on each (to the stage's compliance K/(K + k_e), which the

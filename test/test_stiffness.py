@@ -96,14 +96,19 @@ def test_the_approach_measures_the_contact_and_the_switch_adopts_it():
                                           / k, rel=1e-6)
 
 
-def test_a_refused_slope_schedules_on_the_lower_end_of_its_interval_above_the_design():
-    """No accepted estimate at the switch: the law goes on ``k - 2 se`` when that is above the
-    design stiffness (between the design and the unscheduled law), else stays unscheduled."""
+def test_a_refused_slope_schedules_within_a_factor_of_its_lower_end_above_the_design():
+    """No accepted estimate at the switch: the law goes on ``min(k, f (k - 2 se))`` (f = 2:
+    at most f times the object barring a 2-se error, what the stability check covers) when
+    that is above the design stiffness, else stays unscheduled."""
     k0 = ControllerParams().impedance_design_stiffness_n_per_m
     ctrl = FPController(ControllerParams())
     ctrl.reset(100e-6)
-    for last, sched in (((20000.0, 4500.0), 11000.0), ((8000.0, 2000.0), k0),
-                        ((1000.0, 100.0), k0), (None, k0), ((6.0e4, 1.0e3), 3.0e4)):
+    for last, sched in (((20000.0, 4500.0), 20000.0),     # the point estimate: within f
+                        ((20000.0, 6000.0), 16000.0),     # f times the lower end binds
+                        ((11848.9, 3746.2), 2 * (11848.9 - 2 * 3746.2)),   # (seed 10)
+                        ((8000.0, 2000.0), 8000.0), ((9000.0, 2500.0), 8000.0),
+                        ((6000.0, 2000.0), k0), ((1000.0, 100.0), k0), (None, k0),
+                        ((6.0e4, 1.0e3), 3.0e4)):         # clipped to the object range
         ctrl._schedule_on(None)
         ctrl._schedule_on_interval(last)
         assert ctrl.schedule == pytest.approx(k0 / sched, rel=1e-12), last
