@@ -643,7 +643,7 @@ class FPController:
         at 400 rad/s instead of 53.6 rad/s, its reading dithering between two steps around
         F_P2F: the true force wandered by +-1 mN (an 8.6 % overshoot on 15 mN). The lower
         end alone (up to ``e71d174``) left 11.8 +- 3.7 kN/m unscheduled (its lower end
-        4.4 kN/m is below ``k_0``); this schedules it on 8.8 kN/m. (On an object softer than
+        4.4 kN/m is below ``k_0``); this schedules it on 8.7 kN/m. (On an object softer than
         ``k_0`` the unscheduled law is slower than designed, not noisier, and the loading's
         first estimate comes within a few samples.)
         """
