@@ -16,8 +16,13 @@ the force that the model would give for the indentation that was measured):
 
 * ``kelvin_voigt``: ``F = k delta + c delta'`` while positive; parameters
   ``contact_position_m``, ``stiffness_n_per_m``, ``damping_n_s_per_m``. ``c`` is fitted on
-  the samples in position mode (the approach and the retraction; the central difference of
-  the measured position there), where the motion does not depend on the force noise. In
+  the samples in position mode (the approach and the retraction), where the motion does not
+  depend on the force noise, against the stage's velocity at the samples
+  (:func:`sample_velocity`: the identified stage's motion under a drive held over each
+  period, which the controller's ``stage_*`` parameters give). Not a difference of the
+  positions: that is the mean velocity over a period, while the force is the dashpot's at
+  the sample, and on this stage the one is ~0.78 of the other, which read ``c`` ~22 % low
+  once the sensor resolved it. Without an identified stage, the central difference. In
   force mode the velocity the record holds is the stage's 250 Hz jitter, which the
   controller makes from the force noise itself: the backward difference reads it low (``c``
   ~0 on 8 N s/m), any differentiator that uses later samples high (it reads the
@@ -28,7 +33,7 @@ the force that the model would give for the indentation that was measured):
   difference throughout. (The F2P switch's own sample is labelled RETRACT though its motion
   answers its force: one sample a cycle. A cycle aborted before the retraction leaves c to
   the approach alone, at one speed, which the contact point nearly mimics: its interval is
-  then wide, not wrong.)
+  then wide, not wrong.) ``fit.velocity`` says which velocity was used.
 * ``hertz_sls``: a sphere on a standard linear solid by the Lee-Radok hereditary integral,
   ``F = A (E_inf psi + (E0 - E_inf) q)``, ``psi = max(delta, 0)^(3/2)``,
   ``A = 4 sqrt(R) / (3 (1 - nu^2))``, ``q`` the fading memory of ``d psi`` updated exactly
@@ -57,12 +62,13 @@ samples pin it, and the parameters are not biased by it.
 
 The dissipated energy is the area of the force-indentation loop,
 ``W = sum (F_k + F_k+1) / 2 (x_k+1 - x_k)`` over the samples in contact (by the fitted
-model) and one free sample at either end, of the fitted model's force on the measured
-indentation; its interval is the fit's covariance propagated to ``W`` (central
-differences). Not the loop of the sensor's force: in force control the controller answers
-the force noise with the next motion, so the noise and ``x_k+1 - x_k`` are correlated and
-that loop is biased (by -4.5 % on pdms_sylgard184); it is reported as
-``fit.sensor_loop_area_j``.
+model) and one free sample at either end, of the fitted object's force on the measured
+indentation (a spring's: ``k delta + c v`` with the velocity at the samples everywhere,
+force mode included, not the nuisance term; with no identified stage, the fit's force);
+its interval is the fit's covariance propagated to ``W`` (central differences). Not the
+loop of the sensor's force: in force control the controller answers the force noise with
+the next motion, so the noise and ``x_k+1 - x_k`` are correlated and that loop is biased
+(by -4.5 % on pdms_sylgard184); it is reported as ``fit.sensor_loop_area_j``.
 
 Truth (:func:`add_truth`) is reporting only: the plant's parameters (and, for the energy, the
 loop of the ground-truth columns) set beside the fitted values, after the fit.
@@ -77,6 +83,7 @@ from typing import Mapping
 
 import numpy as np
 from scipy import signal, stats
+from scipy.linalg import expm
 from scipy.optimize import least_squares
 
 from .supervisor import Phase
@@ -111,6 +118,15 @@ TRUTH_KEYS = {'contact_position_m': 'object_position_m',
 #: which a spring's damping is fitted there (:func:`fit_kelvin_voigt`); fewer: one ``c``
 #: on the backward difference throughout.
 MIN_FREE_CONTACT = 20
+
+#: The identified stage (``fp_controller``'s parameters, a lab's datasheet or identification,
+#: never the plant's) from which a spring's fit takes the velocity at the samples
+#: (:func:`sample_velocity`).
+STAGE_MODEL_KEYS = ('stage_mass_kg', 'stage_damping_n_s_per_m', 'stage_stiffness_n_per_m')
+
+#: The zero-phase low-pass on the positions before the velocity is reconstructed (Hz): above
+#: the approach's and the ramps' motion, below the 1 kHz record's 500 Hz.
+VELOCITY_CUTOFF_HZ = 200.0
 
 #: The contact point's step (um, the fit's unit for it) in the Jacobian's central differences.
 CONTACT_STEP_UM = 0.01
@@ -148,6 +164,8 @@ class Characterization:
     energy: tuple = (float('nan'), (float('nan'), float('nan')))
     truth: dict = dataclasses.field(default_factory=dict)
     force_of: object = None          # the model's force (N) on the window for given values
+    energy_of: object = None         # the force whose loop is the dissipated energy (force_of)
+    velocity: str | None = None      # how a dashpot's velocity was taken from the record
     sensor_loop_j: float = float('nan')
     force_resolution_n: float | None = None
 
@@ -200,6 +218,7 @@ class Characterization:
                     'force_sensor': {'resolution_n': self.force_resolution_n,
                                      **self.sensor_terms()},
                     'sensor_loop_area_j': self.sensor_loop_j,
+                    **({'velocity': self.velocity} if self.velocity else {}),
                     **self.nuisance_terms(),
                     'correlation': {a: {b: float(corr[i, j]) for j, b in enumerate(self.names)}
                                     for i, a in enumerate(self.names)}},
@@ -207,7 +226,10 @@ class Characterization:
                         'residual, inflated for its serial correlation), Student t 97.5 %; '
                         "the dissipated energy (the fitted model's loop on the measured "
                         'indentation): the covariance propagated to it',
-            'inputs': 'measured position, tared measured force, phase (never ground truth)',
+            'inputs': 'measured position, tared measured force, phase'
+                      + (", the identified stage (the controller's stage_* parameters)"
+                         if self.velocity and 'identified' in self.velocity else '')
+                      + ' (never ground truth)',
         }
 
 
@@ -240,6 +262,70 @@ def _memory(t_s: np.ndarray, psi: np.ndarray, tau_s: float) -> np.ndarray:
     for k in range(1, psi.size):
         q[k] = a[k - 1] * q[k - 1] + b[k - 1] * dpsi[k]
     return q
+
+
+def _zoh_inverse(mass_kg: float, damping_n_s_per_m: float, stiffness_n_per_m: float,
+                 step_s: float) -> tuple[float, float, float]:
+    """``(a, b1, b0)`` of ``v_k+1 = a v_k + b1 x_k+1 + b0 x_k``: the velocity of a mass on a
+    spring and a dashpot at the samples, from its positions there, when the force that drives
+    it is held over each period (its exact discretization, the held force eliminated).
+    """
+    m, c, k, h = mass_kg, damping_n_s_per_m, stiffness_n_per_m, step_s
+    aug = np.zeros((3, 3))
+    aug[0, 1] = h
+    aug[1, 0], aug[1, 1], aug[1, 2] = -k / m * h, -c / m * h, h / m
+    e = expm(aug)
+    phi, gam = e[:2, :2], e[:2, 2]
+    ratio = gam[1] / gam[0]
+    return (float(phi[1, 1] - ratio * phi[0, 1]), float(ratio),
+            float(phi[1, 0] - ratio * phi[0, 0]))
+
+
+def sample_velocity(t_s: np.ndarray, position_m: np.ndarray, stage: Mapping | None,
+                    contact_position_m: float, contact_stiffness_n_per_m: float,
+                    contact_damping_n_s_per_m: float = 0.0,
+                    cutoff_hz: float = VELOCITY_CUTOFF_HZ) -> np.ndarray | None:
+    """The stage's velocity at the sample instants, from the measured positions and the
+    identified stage (``stage``: :data:`STAGE_MODEL_KEYS`), or None without one (or with an
+    uneven record, or a discretization whose inverse is not stable).
+
+    The drive is held over each control period, so between two samples the stage follows
+    its own dynamics from a step: the velocity at a sample is not the mean velocity over
+    the period around it (on a steady approach it is ~0.78 of it on this 250 Hz stage, which
+    read a dashpot ~22 % low). Eliminating the held drive from the exact discretization of
+    ``m x'' + c_s x' + K x = u`` (in contact ``K + k``, ``c_s + c``: the object's spring and
+    dashpot act on the stage within the period) gives the velocity at the samples from the
+    positions alone (:func:`_zoh_inverse`), through a pole at ``a`` ~ -0.88 that would
+    carry the position noise near the Nyquist frequency: the positions are first filtered
+    (Butterworth, 2nd order, zero phase) at ``cutoff_hz``. A stage model 10 % off moves a
+    fitted dashpot ~3 % (its mass or stiffness; its damping much less).
+    """
+    if not stage or any(stage.get(key) is None for key in STAGE_MODEL_KEYS):
+        return None
+    t = np.asarray(t_s, dtype=float)
+    x = np.asarray(position_m, dtype=float)
+    h = _uniform_step(t)
+    if h is None or x.size < 16 or not 0.0 < cutoff_hz < 0.45 / h:
+        return None
+    mass, damping, stiffness = (float(stage[key]) for key in STAGE_MODEL_KEYS)
+    free = _zoh_inverse(mass, damping, stiffness, h)
+    touch = _zoh_inverse(mass, damping + max(contact_damping_n_s_per_m, 0.0),
+                         stiffness + max(contact_stiffness_n_per_m, 0.0), h)
+    if max(abs(free[0]), abs(touch[0])) >= 0.99:
+        return None
+    b, a = signal.butter(2, cutoff_hz * 2.0 * h)
+    xf = signal.filtfilt(b, a, x)
+    inside = (xf[1:] > contact_position_m) | (xf[:-1] > contact_position_m)
+    coef = np.where(inside[:, None], np.array(touch)[None, :], np.array(free)[None, :])
+    v = np.empty_like(xf)
+    v[0] = (xf[1] - xf[0]) / h
+    ca, cb1, cb0 = coef[:, 0].tolist(), coef[:, 1].tolist(), coef[:, 2].tolist()
+    xl = xf.tolist()
+    vk = float(v[0])
+    for i in range(xf.size - 1):
+        vk = ca[i] * vk + cb1[i] * xl[i + 1] + cb0[i] * xl[i]
+        v[i + 1] = vk
+    return v
 
 
 def _pushing(delta: np.ndarray, force_n: np.ndarray) -> np.ndarray:
@@ -430,9 +516,12 @@ def _fit(model, names, scale, offset, p0, lower, force_of, data, given) -> Chara
 
 
 def fit_kelvin_voigt(t_s: np.ndarray, position_m: np.ndarray, force_n: np.ndarray,
-                     phase: np.ndarray | None = None) -> Characterization:
+                     phase: np.ndarray | None = None,
+                     stage: Mapping | None = None) -> Characterization:
     """Fit ``F = k (x - x_c) + c x'`` (clamped at >= 0) and the force sensor's offset to the
-    measured record.
+    measured record; ``stage``: the identified stage (:data:`STAGE_MODEL_KEYS`), from which
+    the velocity at the samples is reconstructed (:func:`sample_velocity`; without it, the
+    central difference of the positions).
     """
     w = fit_window(phase, np.asarray(t_s).size)
     t, x, f = (np.asarray(a, dtype=float)[w] for a in (t_s, position_m, force_n))
@@ -447,9 +536,19 @@ def fit_kelvin_voigt(t_s: np.ndarray, position_m: np.ndarray, force_n: np.ndarra
     p0, lower = np.array([0.0, 1.0, 0.0]), np.array([-np.inf, 0.0, -np.inf])
     free = None if phase is None else np.isin(np.asarray(phase, dtype=float)[w],
                                               [float(q) for q in _POSITION_PHASES])
+    # the velocity at the samples, on the loading ramp's contact point and slope (a 10 %
+    # error of the contact's stiffness moves it less than the stage model's own)
+    at_samples = sample_velocity(t, x, stage, xc0, k0)
+    velocity = ('the identified stage (stage_mass_kg, stage_damping_n_s_per_m, '
+                'stage_stiffness_n_per_m) driven by a force held over each period, from '
+                f'the positions filtered at {VELOCITY_CUTOFF_HZ:g} Hz' if at_samples is not None
+                else 'the central difference of the positions (no identified stage)')
     if free is None or free.all() or np.count_nonzero(free & (x > xc0)) < MIN_FREE_CONTACT:
+        velocity = 'the backward difference of the positions (no position-mode contact)'
+
         def force_of(v):
             return kelvin_voigt_force(x - v[0], rate, v[1], v[2])
+        energy_of = force_of
     else:
         # c from the samples in position mode (the approach and the retraction), where the
         # motion does not answer the force noise, by the central difference (the velocity
@@ -458,7 +557,7 @@ def fit_kelvin_voigt(t_s: np.ndarray, position_m: np.ndarray, force_n: np.ndarra
         # which the controller makes from the noise, is all the velocity the record holds:
         # the backward difference reads it low (c ~ 0 on 8 N s/m), later samples high
         # (the controller's answer to each sample's noise)
-        central = np.gradient(x, t)
+        central = np.gradient(x, t) if at_samples is None else at_samples
         rate_free = np.where(free, central, 0.0)
         rate_forced = np.where(free, 0.0, rate)
         names += ('force_mode_damping_n_s_per_m',)
@@ -469,8 +568,19 @@ def fit_kelvin_voigt(t_s: np.ndarray, position_m: np.ndarray, force_n: np.ndarra
             delta = x - v[0]
             return _pushing(delta, v[1] * delta + v[2] * rate_free + v[3] * rate_forced)
 
-    return _fit('kelvin_voigt', names, scale, offset, p0, lower, force_of,
-                (t, x, f, phase, w), {})
+        if at_samples is None:
+            energy_of = force_of
+        else:
+            def energy_of(v):
+                # the object's own loop: its dashpot (c from position mode) on the velocity
+                # at the samples everywhere, force mode included (not the nuisance term)
+                return kelvin_voigt_force(x - v[0], at_samples, v[1], v[2])
+
+    out = _fit('kelvin_voigt', names, scale, offset, p0, lower, force_of,
+               (t, x, f, phase, w), {})
+    out.energy_of = energy_of
+    out.velocity = velocity
+    return out
 
 
 def fit_hertz_sls(t_s: np.ndarray, position_m: np.ndarray, force_n: np.ndarray,
@@ -555,7 +665,8 @@ def _contact_span(model_force: np.ndarray) -> slice:
 
 def characterize(t_s: np.ndarray, position_m: np.ndarray, force_n: np.ndarray,
                  phase: np.ndarray | None, model: str, indenter_radius_m: float | None = None,
-                 poisson_ratio: float | None = None) -> Characterization:
+                 poisson_ratio: float | None = None,
+                 stage_model: Mapping | None = None) -> Characterization:
     """Fit ``model`` (:data:`MODELS`) to a measured record and add the dissipated energy.
 
     Parameters
@@ -568,9 +679,12 @@ def characterize(t_s: np.ndarray, position_m: np.ndarray, force_n: np.ndarray,
         ``kelvin_voigt`` or ``hertz_sls``.
     indenter_radius_m, poisson_ratio
         R (m) and nu, needed for ``hertz_sls``.
+    stage_model
+        The identified stage (:data:`STAGE_MODEL_KEYS`), for a spring's velocity at the
+        samples (:func:`sample_velocity`), or None.
     """
     if model == 'kelvin_voigt':
-        out = fit_kelvin_voigt(t_s, position_m, force_n, phase)
+        out = fit_kelvin_voigt(t_s, position_m, force_n, phase, stage_model)
     elif model == 'hertz_sls':
         if indenter_radius_m is None or poisson_ratio is None:
             raise ValueError('hertz_sls needs the indenter radius and the Poisson ratio')
@@ -583,8 +697,10 @@ def characterize(t_s: np.ndarray, position_m: np.ndarray, force_n: np.ndarray,
     c['contact'] = span
     x = c['position_m'][span]
 
+    energy_of = out.energy_of or out.force_of
+
     def energy(values):
-        return loop_energy(x, out.force_of(values)[span], 0.0, 0.0)[0]
+        return loop_energy(x, energy_of(values)[span], 0.0, 0.0)[0]
 
     w = energy(out.values)
     std = np.sqrt(np.diag(out.cov))
@@ -621,16 +737,22 @@ def add_truth(out: Characterization, stage: Mapping, x_true_m: np.ndarray | None
 
 
 def characterize_series(series: Mapping[str, np.ndarray], stage: Mapping,
-                        truth: bool = True) -> Characterization:
+                        truth: bool = True,
+                        identified: Mapping | None = None) -> Characterization:
     """:func:`characterize` on a run's series (``simulate``'s columns, or a bag's): the fit
     reads ``t_s``, ``x_meas_m``, ``f_meas_n``, ``phase``; the model, R and nu from
-    ``stage`` (the ``nanocube_sim`` parameters); then, if ``truth``, :func:`add_truth` from
-    ``stage`` and the ground-truth columns.
+    ``stage`` (the ``nanocube_sim`` parameters); the identified stage from ``identified``
+    (the ``fp_controller`` parameters: :data:`STAGE_MODEL_KEYS`; never the plant's own);
+    then, if ``truth``, :func:`add_truth` from ``stage`` and the ground-truth columns.
     """
     model = stage.get('object_model', 'kelvin_voigt')
     phase = series.get('phase')
+    stage_model = None
+    if identified is not None:
+        stage_model = {key: identified.get(key) for key in STAGE_MODEL_KEYS}
     out = characterize(series['t_s'], series['x_meas_m'], series['f_meas_n'], phase, model,
-                       stage.get('object_indenter_radius_m'), stage.get('object_poisson_ratio'))
+                       stage.get('object_indenter_radius_m'), stage.get('object_poisson_ratio'),
+                       stage_model)
     if truth:
         window = fit_window(phase, np.asarray(series['t_s']).size)
         add_truth(out, stage, series.get('x_true_m'), series.get('f_true_n'), window)

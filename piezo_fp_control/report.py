@@ -360,6 +360,17 @@ def _stage_params(params) -> dict | None:
     return merged
 
 
+def _controller_params(params) -> dict | None:
+    """The controller's parameters of a run (``fp_controller`` over ``/**``: its identified
+    stage for the characterization), or None.
+    """
+    if not params or 'fp_controller' not in params:
+        return None
+    merged = dict(params.get('/**', {}))
+    merged.update(params['fp_controller'])
+    return merged
+
+
 def _json_clean(obj):
     if isinstance(obj, float) and not math.isfinite(obj):
         return None
@@ -434,7 +445,8 @@ def main(argv: list[str] | None = None) -> int:
                          'object model to fit)')
         else:
             from .simulate_main import write_characterization
-            notes.append(write_characterization(args.out, series, stage, svg=True))
+            notes.append(write_characterization(args.out, series, stage, svg=True,
+                                                identified=_controller_params(params)))
             png = os.path.join(args.out, 'characterization.png')
             if os.path.exists(png):
                 paths.append(png)

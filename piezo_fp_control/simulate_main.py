@@ -209,7 +209,8 @@ def main(argv: list[str] | None = None) -> int:
         with open(os.path.join(args.out, 'summary.json'), 'w', encoding='utf-8') as handle:
             json.dump(_clean(summary), handle, indent=2)
         say(_table(summary))
-        say(write_characterization(args.out, series, dataclasses.asdict(cfg.stage)))
+        say(write_characterization(args.out, series, dataclasses.asdict(cfg.stage),
+                                   identified=dataclasses.asdict(cfg.controller)))
         say(f'wrote {args.out}/summary.json and series.npz')
         failures = figure_failures(summary, cfg.task.desired_force_n)
         if failures:
@@ -285,17 +286,18 @@ def _sweep(args, show: bool, say) -> int:
 
 
 def write_characterization(out: str, series: dict, stage: dict, truth: bool = True,
-                           svg: bool = False) -> str:
+                           svg: bool = False, identified: dict | None = None) -> str:
     """Fit the object to the run's measured record (:func:`.characterize_series`) and write
     ``characterization.json`` and ``characterization.png`` (``svg``: and ``.svg``) into
-    ``out``; returns a line that says what was fitted. A record that cannot be fitted (no
-    contact: an aborted approach) gets a ``characterization.json`` with its ``error`` and no
-    figure.
+    ``out``; returns a line that says what was fitted. ``identified``: the controller's
+    parameters (its identified stage, for a spring's velocity at the samples). A record
+    that cannot be fitted (no contact: an aborted approach) gets a
+    ``characterization.json`` with its ``error`` and no figure.
     """
     from .characterization import characterize_series, plot_characterization
     path = os.path.join(out, 'characterization.json')
     try:
-        result = characterize_series(series, stage, truth=truth)
+        result = characterize_series(series, stage, truth=truth, identified=identified)
     except (ValueError, np.linalg.LinAlgError) as exc:
         with open(path, 'w', encoding='utf-8') as handle:
             json.dump({'model': stage.get('object_model'), 'error': str(exc)}, handle,

@@ -142,7 +142,8 @@ def fit_coverage(series: Mapping[str, np.ndarray], cfg: SimConfig) -> tuple[int,
     except ImportError:
         return None
     try:
-        doc = characterize_series(series, dataclasses.asdict(cfg.stage)).to_json()
+        doc = characterize_series(series, dataclasses.asdict(cfg.stage),
+                                  identified=dataclasses.asdict(cfg.controller)).to_json()
     except Exception:                        # a run the fit cannot use: no interval at all
         return 0, 0
     return coverage_of(doc)

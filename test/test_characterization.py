@@ -4,6 +4,7 @@ and the coverage of the intervals), and on a cycle of every object preset (issue
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import os
@@ -18,8 +19,10 @@ from piezo_fp_control.characterization import (
     hertz_coefficient,
     hertz_sls_force,
     kelvin_voigt_force,
+    sample_velocity,
 )
 from piezo_fp_control.hysteresis import save_weights
+from piezo_fp_control.plant import Stage, StageParams
 from piezo_fp_control.report import main as report_main
 from piezo_fp_control.simulate_main import main as simulate_main
 from piezo_fp_control.simulation import (
@@ -162,6 +165,58 @@ def test_a_record_without_contact_gets_a_reason_not_a_fit(tmp_path):
     assert 'loading ramp' in doc['error'] and not (tmp_path / 'characterization.png').exists()
 
 
+def _staircase_record(stage_params):
+    """A plant driven by a voltage held over each 1 ms period: a 20 um/s approach into the
+    object and a 50 um/s retraction, each speed 30 % modulated at 7 Hz (t, measured x, true
+    x', contact point).
+    """
+    home = Stage(dataclasses.replace(stage_params, object_enabled=False)).reset()
+    xc = home.true_position_m + 1e-6
+    stage = Stage(dataclasses.replace(stage_params, object_position_m=xc))
+    stage.reset()
+    speed = np.concatenate([np.full(400, 20e-6), np.full(160, -50e-6)])
+    speed *= 1.0 + 0.3 * np.sin(2.0 * math.pi * 7.0 * DT * np.arange(speed.size))
+    volts = stage_params.v_home_v + np.cumsum(speed) * DT / stage_params.bw_d1_m_per_v
+    rows = [stage.step(float(v)) for v in volts]
+    x = np.array([r.position_m for r in rows])
+    v = np.array([r.true_velocity_m_per_s for r in rows])
+    return DT * np.arange(1, x.size + 1), x, v, xc
+
+
+def test_the_velocity_at_the_samples_is_the_stages_not_the_mean_over_a_period():
+    """Held over a period, the drive moves the stage in steps: the central difference is the
+    mean velocity around a sample, ~0.78 of the velocity at it on this stage, and reads a
+    dashpot low by as much. The identified stage's inverse gives the velocity at the
+    sample; a 10 % error of its mass or stiffness moves it by a few per cent.
+    """
+    p = StageParams(object_stiffness_n_per_m=5000.0)
+    t, x, v, xc = _staircase_record(p)
+    truth = {'stage_mass_kg': p.mass_kg, 'stage_damping_n_s_per_m': p.damping_n_s_per_m,
+             'stage_stiffness_n_per_m': p.stiffness_n_per_m}
+    inside = slice(50, -20)
+
+    def slope(estimate):                  # the fitted c / c of a dashpot regressed on it
+        e, u = estimate[inside], v[inside]
+        return float(np.dot(e, u) / np.dot(e, e))
+
+    assert slope(np.gradient(x, t)) < 0.9
+    rec = sample_velocity(t, x, truth, xc, 5000.0)
+    assert abs(slope(rec) - 1.0) < 0.02
+    def rms_error(estimate):
+        return float(np.sqrt(np.mean((estimate - v)[inside] ** 2)))
+
+    # what is left is the ringing above the filter's 200 Hz, which a dashpot fit ignores
+    assert rms_error(rec) < 0.5 * rms_error(np.gradient(x, t))
+    for key in ('stage_mass_kg', 'stage_stiffness_n_per_m'):
+        for factor in (0.9, 1.1):
+            off = dict(truth, **{key: truth[key] * factor})
+            assert abs(slope(sample_velocity(t, x, off, xc, 5000.0)) - 1.0) < 0.06, (key,
+                                                                                   factor)
+    assert sample_velocity(t, x, None, xc, 5000.0) is None          # no identified stage
+    uneven = np.concatenate([t[:10], t[10:] + 1e-4])
+    assert sample_velocity(uneven, x, truth, xc, 5000.0) is None
+
+
 # -- every preset, a whole simulated cycle -------------------------------------------------
 @pytest.fixture(scope='module')
 def weights_file(identified, tmp_path_factory):
@@ -192,12 +247,12 @@ BARS = {'instantaneous_modulus_pa': 0.05, 'relaxed_modulus_pa': 0.05,
 #: What a spring's record gives of its dashpot at this sensor's noise (README:
 #: Characterization). c is fitted on the contact samples in position mode (the approach from
 #: the touch to F_P2F, the retraction from F_F2P), where the motion does not answer the force
-#: noise: an unbiased c with a wide interval (paper_spring 2.08 [-3.56, 7.72] vs 2,
-#: stiff_spring 4.07 [-8.42, 16.55] vs 8, the default seed). Over 20 seeds its interval covered
-#: the truth 16 times on paper_spring at 20 um/s and 17 on stiff_spring at 100 um/s. The
-#: dissipated energy is the fitted model's loop, whose force-mode part rides on the stage's
-#: 250 Hz jitter, which the backward difference reads low: its interval covered the truth
-#: 15 times of 20 on stiff_spring at 100 um/s.
+#: noise, on the stage's velocity at the samples: unbiased, but its dashpot force c v is
+#: tens of uN there, so its interval is ±250 % at the Nano17 (paper_spring 2.65 [-4.58, 9.89]
+#: vs 2, stiff_spring 4.68 [-11.7, 21.0] vs 8, the default seed); over 20 seeds at either
+#: speed its interval covered the truth 16 to 19 times. The dissipated energy is c's loop, as
+#: wide. Neither can be within 10 % at this sensor; with a sensor 100 times finer both are
+#: (test_a_finer_force_sensor_resolves_the_spring_damping).
 SPRING_DAMPING = ('damping_n_s_per_m', 'dissipated_energy_j')
 
 
@@ -233,19 +288,36 @@ def test_every_preset_is_characterized_within_the_bars(preset_run):
     assert (out / 'characterization.png').stat().st_size > 10000
 
 
-def test_a_springs_damping_interval_covers_its_truth(preset_run, request):
+def test_a_springs_damping_interval_covers_its_truth(preset_run):
     name, _, doc, cfg = preset_run
     if cfg.stage.object_model != 'kelvin_voigt':
         pytest.skip('no dashpot')
-    entry = doc['parameters']['damping_n_s_per_m']
-    assert entry['ci95'][0] <= entry['truth'] <= entry['ci95'][1], (name, entry)
+    assert 'identified stage' in doc['fit']['velocity']
+    for key in SPRING_DAMPING:
+        entry = doc['parameters'][key]
+        assert entry['ci95'][0] <= entry['truth'] <= entry['ci95'][1], (name, key, entry)
     assert doc['fit']['force_mode_damping_n_s_per_m']['unit'] == 'N s/m'    # the nuisance
-    # not strict: the default seed's energy interval covers its truth on both springs,
-    # 15 of 20 seeds do on stiff_spring at 100 um/s (SPRING_DAMPING)
-    request.applymarker(pytest.mark.xfail(strict=False, reason="the loop's force-mode part "
-                                          'is read low from the jitter (SPRING_DAMPING)'))
-    entry = doc['parameters']['dissipated_energy_j']
-    assert entry['ci95'][0] <= entry['truth'] <= entry['ci95'][1], (name, entry)
+
+
+def test_a_finer_force_sensor_resolves_the_spring_damping(weights_file, tmp_path):
+    """The dashpot's force on the paper spring is ~50 uN, below the Nano17's noise: with a
+    force sensor 100 times finer (12 uN noise, 31 uN steps) its interval is ~±5 %, and the
+    fit must then find c and the loop's energy near the truth, not ~22 % low as the mean
+    velocity over a period read them (README: Characterization).
+    """
+    code = simulate_main(['--out', str(tmp_path), '--quiet', '--no-progress', '--object',
+                          'paper_spring', '--weights', weights_file, '--config', CONFIG_DIR,
+                          '--set', 'nanocube_sim:force_noise_n=1.2e-5',
+                          '--set', 'nanocube_sim:force_resolution_n=3.125e-5'])
+    assert code in (0, 3)
+    doc = json.loads((tmp_path / 'characterization.json').read_text())
+    assert 'identified stage' in doc['fit']['velocity']
+    for key in SPRING_DAMPING:
+        entry = doc['parameters'][key]
+        lo, hi = entry['ci95']
+        assert (hi - lo) / 2 < 0.1 * entry['truth'], (key, entry)
+        assert lo <= entry['truth'] <= hi, (key, entry)
+        assert abs(entry['value'] - entry['truth']) < 0.1 * entry['truth'], (key, entry)
 
 
 def test_stage_report_gives_the_same_characterization(preset_run):

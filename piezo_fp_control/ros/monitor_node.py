@@ -200,9 +200,10 @@ class RunMonitor(Node):
         """Fit the object to the run's measured record, write characterization.json/png and
         publish the document (latched) on ``characterization``.
         """
-        from ..report import _stage_params
+        from ..report import _controller_params, _stage_params
         from ..simulate_main import write_characterization
-        stage = _stage_params(self._run_parameters())
+        params = self._run_parameters()
+        stage = _stage_params(params)
         path = os.path.join(self.out, 'characterization.json')
         if stage is None:
             doc = {'error': "no run parameters (the recorder's params.yaml): the object model "
@@ -211,7 +212,8 @@ class RunMonitor(Node):
                 json.dump(doc, handle, indent=2)
         else:
             try:
-                self.get_logger().info(write_characterization(self.out, series, stage))
+                self.get_logger().info(write_characterization(
+                    self.out, series, stage, identified=_controller_params(params)))
             except Exception as exc:          # the run's figures are written: report it
                 self.get_logger().error(f'characterization failed: {exc}')
                 with open(path, 'w', encoding='utf-8') as handle:
