@@ -818,6 +818,9 @@ def _model_creep(out: Characterization, smooth: int = 51) -> np.ndarray:
     d = np.zeros_like(fs)
     if out.model == 'kelvin_voigt':
         k, damp = out.value('stiffness_n_per_m'), out.value('damping_n_s_per_m')
+        # a dashpot fitted below 0 (inside its interval at this sensor's noise) has no creep:
+        # drawn as 0, since the recursion with c < -k h / 2 diverges
+        damp = max(damp, 0.0)
         for i in range(1, fs.size):
             h = t[i] - t[i - 1]
             d[i] = (fs[i] + damp / h * d[i - 1]) / (k + damp / h)

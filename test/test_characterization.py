@@ -14,11 +14,13 @@ import pytest
 from scipy import stats
 
 from piezo_fp_control.characterization import (
+    _model_creep,
     characterize,
     characterize_series,
     hertz_coefficient,
     hertz_sls_force,
     kelvin_voigt_force,
+    plot_characterization,
     sample_velocity,
 )
 from piezo_fp_control.hysteresis import save_weights
@@ -134,6 +136,22 @@ def test_the_fit_recovers_known_parameters_and_its_intervals_cover_them(model, q
     for name, errs in errors.items():
         errs = np.asarray(errs)
         assert abs(errs.mean()) <= 3 * errs.std(ddof=1) / math.sqrt(n) + 1e-15, name
+
+
+def test_a_dashpot_fitted_below_zero_is_drawn_without_creep(tmp_path):
+    """At the Nano17's noise a spring's c may come out below 0, inside its interval; the
+    plot's creep must stay finite (the recursion diverges for c < -k h / 2) and equal the
+    spring's F / k.
+    """
+    t, x, f, phase, _ = _synthetic('kelvin_voigt', 1)
+    out = characterize(t, x, f, phase, 'kelvin_voigt')
+    out.values[out.names.index('damping_n_s_per_m')] = -10.0       # -k h / 2 = -2.5 N s/m
+    with np.errstate(all='raise'):
+        creep = _model_creep(out)
+        path = plot_characterization(out, str(tmp_path / 'c.png'))
+    forces = np.convolve(np.maximum(out.curves['force_n'], 0.0), np.ones(51) / 51, 'same')
+    assert np.allclose(creep[1:], forces[1:] / out.value('stiffness_n_per_m'))
+    assert os.path.getsize(path) > 10000
 
 
 def test_the_fit_reads_measured_signals_only(tmp_path):
