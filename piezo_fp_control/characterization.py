@@ -33,7 +33,8 @@ the force that the model would give for the indentation that was measured):
   difference throughout. (The F2P switch's own sample is labelled RETRACT though its motion
   answers its force: one sample a cycle. A cycle aborted before the retraction leaves c to
   the approach alone, at one speed, which the contact point nearly mimics: its interval is
-  then wide, not wrong.) ``fit.velocity`` says which velocity was used.
+  then wide, not wrong.) ``fit.velocity`` says which velocity was used,
+  ``fit.velocity_source`` names it.
 * ``hertz_sls``: a sphere on a standard linear solid by the Lee-Radok hereditary integral,
   ``F = A (E_inf psi + (E0 - E_inf) q)``, ``psi = max(delta, 0)^(3/2)``,
   ``A = 4 sqrt(R) / (3 (1 - nu^2))``, ``q`` the fading memory of ``d psi`` updated exactly
@@ -64,7 +65,9 @@ The dissipated energy is the area of the force-indentation loop,
 ``W = sum (F_k + F_k+1) / 2 (x_k+1 - x_k)`` over the samples in contact (by the fitted
 model) and one free sample at either end, of the fitted object's force on the measured
 indentation (a spring's: ``k delta + c v`` with the velocity at the samples everywhere,
-force mode included, not the nuisance term; with no identified stage, the fit's force);
+force mode included, not the nuisance term, filtered at :data:`ENERGY_VELOCITY_CUTOFF_HZ`
+to keep the force mode's jitter; with no identified stage, or no position-mode contact, the
+fit's force, on the backward difference in force mode);
 its interval is the fit's covariance propagated to ``W`` (central differences). Not the
 loop of the sensor's force: in force control the controller answers the force noise with
 the next motion, so the noise and ``x_k+1 - x_k`` are correlated and that loop is biased
@@ -124,9 +127,23 @@ MIN_FREE_CONTACT = 20
 #: (:func:`sample_velocity`).
 STAGE_MODEL_KEYS = ('stage_mass_kg', 'stage_damping_n_s_per_m', 'stage_stiffness_n_per_m')
 
-#: The zero-phase low-pass on the positions before the velocity is reconstructed (Hz): above
-#: the approach's and the ramps' motion, below the 1 kHz record's 500 Hz.
+#: The zero-phase low-pass on the positions before the velocity is reconstructed, for a
+#: dashpot's fit (Hz, Butterworth order): above the approach's and the ramps' motion, below
+#: the 1 kHz record's 500 Hz. The stage's 250 Hz ringing it attenuates is left in the
+#: residual, uncorrelated with the slower motion c is fitted on.
 VELOCITY_CUTOFF_HZ = 200.0
+VELOCITY_FILTER_ORDER = 2
+
+#: The same for the dissipated energy, which holds the 250 Hz jitter of force mode: a steeper
+#: filter, higher. Measured on seven records (true k and c, the loop of the true force as
+#: the reference): -2.5 to +5.2 %, against -15.8 to +0.3 % with the fit's 200 Hz filter and
+#: +0.8 to +25 % unfiltered (the position noise, in both v and the loop's steps, biases it
+#: up; the filter's attenuation of the jitter, down).
+ENERGY_VELOCITY_CUTOFF_HZ = 300.0
+ENERGY_VELOCITY_FILTER_ORDER = 4
+
+#: The fewest even sample steps a stretch needs for the velocity to be reconstructed there.
+MIN_VELOCITY_SAMPLES = 16
 
 #: The contact point's step (um, the fit's unit for it) in the Jacobian's central differences.
 CONTACT_STEP_UM = 0.01
@@ -166,6 +183,7 @@ class Characterization:
     force_of: object = None          # the model's force (N) on the window for given values
     energy_of: object = None         # the force whose loop is the dissipated energy (force_of)
     velocity: str | None = None      # how a dashpot's velocity was taken from the record
+    velocity_source: str | None = None   # identified_stage, central_difference, ...
     sensor_loop_j: float = float('nan')
     force_resolution_n: float | None = None
 
@@ -218,7 +236,8 @@ class Characterization:
                     'force_sensor': {'resolution_n': self.force_resolution_n,
                                      **self.sensor_terms()},
                     'sensor_loop_area_j': self.sensor_loop_j,
-                    **({'velocity': self.velocity} if self.velocity else {}),
+                    **({'velocity': self.velocity, 'velocity_source': self.velocity_source}
+                       if self.velocity else {}),
                     **self.nuisance_terms(),
                     'correlation': {a: {b: float(corr[i, j]) for j, b in enumerate(self.names)}
                                     for i, a in enumerate(self.names)}},
@@ -228,7 +247,7 @@ class Characterization:
                         'indentation): the covariance propagated to it',
             'inputs': 'measured position, tared measured force, phase'
                       + (", the identified stage (the controller's stage_* parameters)"
-                         if self.velocity and 'identified' in self.velocity else '')
+                         if self.velocity_source == 'identified_stage' else '')
                       + ' (never ground truth)',
         }
 
@@ -281,51 +300,92 @@ def _zoh_inverse(mass_kg: float, damping_n_s_per_m: float, stiffness_n_per_m: fl
             float(phi[1, 0] - ratio * phi[0, 0]))
 
 
+def _stage_model(stage: Mapping | None) -> tuple[float, float, float] | None:
+    """(mass, damping, stiffness) of the identified stage in ``stage``
+    (:data:`STAGE_MODEL_KEYS`), or None if any is missing, not a number, not finite, or
+    not physical (mass and stiffness > 0, damping >= 0).
+    """
+    if not stage:
+        return None
+    try:
+        mass, damping, stiffness = (float(stage[key]) for key in STAGE_MODEL_KEYS)
+    except (KeyError, TypeError, ValueError):
+        return None
+    if not all(math.isfinite(v) for v in (mass, damping, stiffness)) or mass <= 0.0 \
+            or stiffness <= 0.0 or damping < 0.0:
+        return None
+    return mass, damping, stiffness
+
+
 def sample_velocity(t_s: np.ndarray, position_m: np.ndarray, stage: Mapping | None,
                     contact_position_m: float, contact_stiffness_n_per_m: float,
-                    contact_damping_n_s_per_m: float = 0.0,
-                    cutoff_hz: float = VELOCITY_CUTOFF_HZ) -> np.ndarray | None:
+                    cutoff_hz: float = VELOCITY_CUTOFF_HZ,
+                    order: int = VELOCITY_FILTER_ORDER) -> tuple[np.ndarray | None, str]:
     """The stage's velocity at the sample instants, from the measured positions and the
-    identified stage (``stage``: :data:`STAGE_MODEL_KEYS`), or None without one (or with an
-    uneven record, or a discretization whose inverse is not stable).
+    identified stage (``stage``: :data:`STAGE_MODEL_KEYS`), and a line that says how it was
+    taken; (None, why not) without a valid stage model, with positions that are not all
+    finite, or with a discretization whose inverse is not stable.
 
     The drive is held over each control period, so between two samples the stage follows
     its own dynamics from a step: the velocity at a sample is not the mean velocity over
     the period around it (on a steady approach it is ~0.78 of it on this 250 Hz stage, which
     read a dashpot ~22 % low). Eliminating the held drive from the exact discretization of
-    ``m x'' + c_s x' + K x = u`` (in contact ``K + k``, ``c_s + c``: the object's spring and
-    dashpot act on the stage within the period) gives the velocity at the samples from the
-    positions alone (:func:`_zoh_inverse`), through a pole at ``a`` ~ -0.88 that would
-    carry the position noise near the Nyquist frequency: the positions are first filtered
-    (Butterworth, 2nd order, zero phase) at ``cutoff_hz``. A stage model 10 % off moves a
-    fitted dashpot ~3 % (its mass or stiffness; its damping much less).
+    ``m x'' + c_s x' + K x = u`` (in contact ``K + k``: the object's spring acts on the
+    stage within the period; its dashpot is left out, as it moves the result < 0.1 %)
+    gives the velocity at the samples from the positions alone (:func:`_zoh_inverse`),
+    through a pole at ``a`` ~ -0.88 that would carry the position noise near the Nyquist
+    frequency: the positions are first filtered (Butterworth of ``order``, zero phase) at
+    ``cutoff_hz``. A stage model 10 % off moves a fitted dashpot ~3 % (its mass or
+    stiffness; its damping much less). Each stretch of even sample steps (a real-time
+    record may miss samples) is reconstructed on its own; where a stretch is too short
+    (< :data:`MIN_VELOCITY_SAMPLES`), the central difference.
     """
-    if not stage or any(stage.get(key) is None for key in STAGE_MODEL_KEYS):
-        return None
+    model = _stage_model(stage)
+    if model is None:
+        return None, ('no identified stage (stage_mass_kg, stage_damping_n_s_per_m, '
+                      'stage_stiffness_n_per_m: finite, mass and stiffness > 0)')
     t = np.asarray(t_s, dtype=float)
     x = np.asarray(position_m, dtype=float)
-    h = _uniform_step(t)
-    if h is None or x.size < 16 or not 0.0 < cutoff_hz < 0.45 / h:
-        return None
-    mass, damping, stiffness = (float(stage[key]) for key in STAGE_MODEL_KEYS)
+    if x.size < MIN_VELOCITY_SAMPLES or not (np.all(np.isfinite(x))
+                                              and np.all(np.isfinite(t))):
+        return None, 'positions or times not finite, or too few'
+    steps = np.diff(t)
+    h = float(np.median(steps))
+    if not h > 0.0 or not 0.0 < cutoff_hz < 0.45 / h:
+        return None, f"no {cutoff_hz:g} Hz filter below the record's Nyquist frequency"
+    mass, damping, stiffness = model
     free = _zoh_inverse(mass, damping, stiffness, h)
-    touch = _zoh_inverse(mass, damping + max(contact_damping_n_s_per_m, 0.0),
-                         stiffness + max(contact_stiffness_n_per_m, 0.0), h)
+    touch = _zoh_inverse(mass, damping, stiffness + max(contact_stiffness_n_per_m, 0.0), h)
     if max(abs(free[0]), abs(touch[0])) >= 0.99:
-        return None
-    b, a = signal.butter(2, cutoff_hz * 2.0 * h)
-    xf = signal.filtfilt(b, a, x)
-    inside = (xf[1:] > contact_position_m) | (xf[:-1] > contact_position_m)
-    coef = np.where(inside[:, None], np.array(touch)[None, :], np.array(free)[None, :])
-    v = np.empty_like(xf)
-    v[0] = (xf[1] - xf[0]) / h
-    ca, cb1, cb0 = coef[:, 0].tolist(), coef[:, 1].tolist(), coef[:, 2].tolist()
-    xl = xf.tolist()
-    vk = float(v[0])
-    for i in range(xf.size - 1):
-        vk = ca[i] * vk + cb1[i] * xl[i + 1] + cb0[i] * xl[i]
-        v[i + 1] = vk
-    return v
+        return None, "the identified stage's inverse is not stable at this sample step"
+    b, a = signal.butter(order, cutoff_hz * 2.0 * h)
+    v = np.gradient(x, t)
+    cuts = np.flatnonzero(np.abs(steps - h) > 1e-6 * h) + 1
+    bounds = np.concatenate([[0], cuts, [x.size]]).tolist()
+    done = 0
+    for lo, hi in zip(bounds[:-1], bounds[1:]):
+        if hi - lo < MIN_VELOCITY_SAMPLES:
+            continue
+        xf = signal.filtfilt(b, a, x[lo:hi])
+        inside = (xf[1:] > contact_position_m) | (xf[:-1] > contact_position_m)
+        coef = np.where(inside[:, None], np.array(touch)[None, :], np.array(free)[None, :])
+        ca, cb1, cb0 = coef[:, 0].tolist(), coef[:, 1].tolist(), coef[:, 2].tolist()
+        xl = xf.tolist()
+        vk = (xl[1] - xl[0]) / h
+        v[lo] = vk
+        for i in range(len(xl) - 1):
+            vk = ca[i] * vk + cb1[i] * xl[i + 1] + cb0[i] * xl[i]
+            v[lo + i + 1] = vk
+        done += hi - lo
+    if not done:
+        return None, f'no stretch of {MIN_VELOCITY_SAMPLES} even sample steps'
+    why = ('the identified stage (stage_mass_kg, stage_damping_n_s_per_m, '
+           'stage_stiffness_n_per_m) driven by a force held over each period, from the '
+           f'positions filtered at {cutoff_hz:g} Hz')
+    if done < x.size:
+        why += (f' ({done} of {x.size} samples; the central difference on the stretches '
+                'between missing samples)')
+    return v, why
 
 
 def _pushing(delta: np.ndarray, force_n: np.ndarray) -> np.ndarray:
@@ -536,14 +596,8 @@ def fit_kelvin_voigt(t_s: np.ndarray, position_m: np.ndarray, force_n: np.ndarra
     p0, lower = np.array([0.0, 1.0, 0.0]), np.array([-np.inf, 0.0, -np.inf])
     free = None if phase is None else np.isin(np.asarray(phase, dtype=float)[w],
                                               [float(q) for q in _POSITION_PHASES])
-    # the velocity at the samples, on the loading ramp's contact point and slope (a 10 %
-    # error of the contact's stiffness moves it less than the stage model's own)
-    at_samples = sample_velocity(t, x, stage, xc0, k0)
-    velocity = ('the identified stage (stage_mass_kg, stage_damping_n_s_per_m, '
-                'stage_stiffness_n_per_m) driven by a force held over each period, from '
-                f'the positions filtered at {VELOCITY_CUTOFF_HZ:g} Hz' if at_samples is not None
-                else 'the central difference of the positions (no identified stage)')
     if free is None or free.all() or np.count_nonzero(free & (x > xc0)) < MIN_FREE_CONTACT:
+        source = 'backward_difference'
         velocity = 'the backward difference of the positions (no position-mode contact)'
 
         def force_of(v):
@@ -551,14 +605,22 @@ def fit_kelvin_voigt(t_s: np.ndarray, position_m: np.ndarray, force_n: np.ndarra
         energy_of = force_of
     else:
         # c from the samples in position mode (the approach and the retraction), where the
-        # motion does not answer the force noise, by the central difference (the velocity
-        # at the sample); in force mode the dashpot's term has a coefficient of its own
-        # (a nuisance, reported under ``fit``), since there the stage's 250 Hz jitter,
-        # which the controller makes from the noise, is all the velocity the record holds:
-        # the backward difference reads it low (c ~ 0 on 8 N s/m), later samples high
-        # (the controller's answer to each sample's noise)
-        central = np.gradient(x, t) if at_samples is None else at_samples
-        rate_free = np.where(free, central, 0.0)
+        # motion does not answer the force noise, on the velocity at the samples
+        # (:func:`sample_velocity`; on the loading ramp's contact point and slope, whose
+        # errors move it less than the stage model's own), else the central difference; in
+        # force mode the dashpot's term has a coefficient of its own (a nuisance, reported
+        # under ``fit``), since there the stage's 250 Hz jitter, which the controller makes
+        # from the noise, is all the velocity the record holds: the backward difference
+        # reads it low (c ~ 0 on 8 N s/m), later samples high (the controller's answer to
+        # each sample's noise)
+        at_samples, velocity = sample_velocity(t, x, stage, xc0, k0)
+        if at_samples is None:
+            source = 'central_difference'
+            velocity = f'the central difference of the positions ({velocity})'
+            at_samples = np.gradient(x, t)
+        else:
+            source = 'identified_stage'
+        rate_free = np.where(free, at_samples, 0.0)
         rate_forced = np.where(free, 0.0, rate)
         names += ('force_mode_damping_n_s_per_m',)
         scale, offset = np.append(scale, 0.01 * k0), np.append(offset, 0.0)
@@ -568,18 +630,21 @@ def fit_kelvin_voigt(t_s: np.ndarray, position_m: np.ndarray, force_n: np.ndarra
             delta = x - v[0]
             return _pushing(delta, v[1] * delta + v[2] * rate_free + v[3] * rate_forced)
 
-        if at_samples is None:
+        looped, _ = sample_velocity(t, x, stage, xc0, k0, ENERGY_VELOCITY_CUTOFF_HZ,
+                                    ENERGY_VELOCITY_FILTER_ORDER)
+        if looped is None:
             energy_of = force_of
         else:
             def energy_of(v):
                 # the object's own loop: its dashpot (c from position mode) on the velocity
                 # at the samples everywhere, force mode included (not the nuisance term)
-                return kelvin_voigt_force(x - v[0], at_samples, v[1], v[2])
+                return kelvin_voigt_force(x - v[0], looped, v[1], v[2])
 
     out = _fit('kelvin_voigt', names, scale, offset, p0, lower, force_of,
                (t, x, f, phase, w), {})
     out.energy_of = energy_of
     out.velocity = velocity
+    out.velocity_source = source
     return out
 
 

@@ -218,8 +218,9 @@ def test_the_velocity_at_the_samples_is_the_stages_not_the_mean_over_a_period():
         return float(np.dot(e, u) / np.dot(e, e))
 
     assert slope(np.gradient(x, t)) < 0.9
-    rec = sample_velocity(t, x, truth, xc, 5000.0)
-    assert abs(slope(rec) - 1.0) < 0.02
+    rec, why = sample_velocity(t, x, truth, xc, 5000.0)
+    assert abs(slope(rec) - 1.0) < 0.02 and why.startswith('the identified stage')
+
     def rms_error(estimate):
         return float(np.sqrt(np.mean((estimate - v)[inside] ** 2)))
 
@@ -228,11 +229,24 @@ def test_the_velocity_at_the_samples_is_the_stages_not_the_mean_over_a_period():
     for key in ('stage_mass_kg', 'stage_stiffness_n_per_m'):
         for factor in (0.9, 1.1):
             off = dict(truth, **{key: truth[key] * factor})
-            assert abs(slope(sample_velocity(t, x, off, xc, 5000.0)) - 1.0) < 0.06, (key,
-                                                                                   factor)
-    assert sample_velocity(t, x, None, xc, 5000.0) is None          # no identified stage
-    uneven = np.concatenate([t[:10], t[10:] + 1e-4])
-    assert sample_velocity(uneven, x, truth, xc, 5000.0) is None
+            assert abs(slope(sample_velocity(t, x, off, xc, 5000.0)[0]) - 1.0) < 0.06, \
+                (key, factor)
+    # three samples lost (a real-time record): each stretch on its own, as good away from
+    # the gap
+    keep = np.r_[0:300, 303:t.size]
+    gapped, why = sample_velocity(t[keep], x[keep], truth, xc, 5000.0)
+    away = np.r_[50:280, 320:t.size - 20]
+    e, u = gapped[np.searchsorted(keep, away)], v[away]
+    assert abs(float(np.dot(e, u) / np.dot(e, e)) - 1.0) < 0.02
+    assert 'stage' in why and 'samples' not in why      # each stretch long enough
+    # no valid model, or positions it cannot use: None and the reason, never an exception
+    for bad in (None, {}, dict(truth, stage_mass_kg=0.0), dict(truth, stage_mass_kg='heavy'),
+                dict(truth, stage_stiffness_n_per_m=float('nan')),
+                dict(truth, stage_damping_n_s_per_m=-1.0)):
+        got, why = sample_velocity(t, x, bad, xc, 5000.0)
+        assert got is None and why.startswith('no identified stage'), bad
+    assert sample_velocity(t, np.where(t > 0.2, np.nan, x), truth, xc, 5000.0)[0] is None
+    assert sample_velocity(t[:10], x[:10], truth, xc, 5000.0)[0] is None
 
 
 # -- every preset, a whole simulated cycle -------------------------------------------------
@@ -310,7 +324,7 @@ def test_a_springs_damping_interval_covers_its_truth(preset_run):
     name, _, doc, cfg = preset_run
     if cfg.stage.object_model != 'kelvin_voigt':
         pytest.skip('no dashpot')
-    assert 'identified stage' in doc['fit']['velocity']
+    assert doc['fit']['velocity_source'] == 'identified_stage', doc['fit']['velocity']
     for key in SPRING_DAMPING:
         entry = doc['parameters'][key]
         assert entry['ci95'][0] <= entry['truth'] <= entry['ci95'][1], (name, key, entry)
@@ -329,7 +343,7 @@ def test_a_finer_force_sensor_resolves_the_spring_damping(weights_file, tmp_path
                           '--set', 'nanocube_sim:force_resolution_n=3.125e-5'])
     assert code in (0, 3)
     doc = json.loads((tmp_path / 'characterization.json').read_text())
-    assert 'identified stage' in doc['fit']['velocity']
+    assert doc['fit']['velocity_source'] == 'identified_stage', doc['fit']['velocity']
     for key in SPRING_DAMPING:
         entry = doc['parameters'][key]
         lo, hi = entry['ci95']
@@ -340,10 +354,12 @@ def test_a_finer_force_sensor_resolves_the_spring_damping(weights_file, tmp_path
 
 def test_stage_report_gives_the_same_characterization(preset_run):
     name, out, doc, _ = preset_run
-    if name != PRESETS[0]:
-        pytest.skip('one preset is enough: the same code reads a bag')
+    if name not in (PRESETS[0], 'paper_spring'):
+        pytest.skip('one model of each is enough: the same code reads a bag (a spring takes '
+                    "the identified stage from the run's parameters)")
     assert report_main(['--series', str(out / 'series.npz'), '--out',
                         str(out / 'report')]) == 0
     rep = json.loads((out / 'report' / 'characterization.json').read_text())
     assert rep['parameters'] == doc['parameters']
+    assert rep['fit'].get('velocity_source') == doc['fit'].get('velocity_source')
     assert (out / 'report' / 'characterization.png').stat().st_size > 10000
