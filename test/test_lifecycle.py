@@ -163,9 +163,15 @@ def test_signal_mid_run_of_fp_stack_and_pi_identify(tmp_path, weights):
         stack.send_signal(signal.SIGTERM)
         assert_clean_exit(stack, 'fp_stack SIGTERM mid-run')
     env = ros_env()
+    # a sequence long enough to be under way at the signal whatever the host's speed: the
+    # default 10.5 s of stage time ran, lockstep over DDS, and was fitted before a signal
+    # 300 samples + 0.5 s after the watcher's discovery (once, on a quiet host)
+    long = tmp_path / 'long.yaml'
+    long.write_text('pi_identify:\n  ros__parameters:\n    cycles: 300\n')
     with Procs(env) as procs:
         sim = procs.start('nanocube_sim', '--ros-args', *params('nanocube_sim.yaml', str(stage)))
-        ident = procs.start('pi_identify', *node_args('pi_identify', tmp_path, weights))
+        ident = procs.start('pi_identify', *node_args('pi_identify', tmp_path, weights),
+                            '--params-file', str(long))
         wait_for_samples(env, 300)
         time.sleep(RNG.uniform(0.0, 0.5))
         ident.send_signal(signal.SIGINT)
