@@ -180,5 +180,8 @@ def test_sigkill_loses_at_most_a_second_and_the_bag_is_restored(loop, tmp_path, 
           f'({sum(counts.values())} messages); {received_1s_before} had been received 1 s '
           f'before the kill; of the published stream, lost the last {lost_wall:.3f} s '
           f'({(published_by_kill - last_recorded) / 1e6:.0f} samples)')
-    assert published_by_kill >= last_recorded
+    # nothing recorded after the kill: the watcher, spinning in this process, saw the last
+    # recorded sample at most a delivery lag after the kill (it can trail the recorder by a
+    # few samples: 18 ms once, on a quiet host; 100 ms bounds it)
+    assert lost_wall > -0.1, (lost_wall, published_by_kill, last_recorded)
     assert counts['/position'] >= received_1s_before, (counts, reports[-3:])
