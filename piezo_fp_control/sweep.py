@@ -305,8 +305,9 @@ def aggregate(rows: Iterable[Mapping]) -> list[dict]:
         entry['within_bars'] = sum(bool(r['within_bars']) for r in members)
         fitted = [r for r in members if r.get('ci_fitted') is not None]
         total = sum(r['ci_fitted'] for r in fitted)
-        entry['ci_coverage_pct'] = (100.0 * sum(r['ci_covered'] for r in fitted) / total
-                                    if total else None)
+        entry['ci_covered'] = sum(r['ci_covered'] for r in fitted)
+        entry['ci_fitted'] = total
+        entry['ci_coverage_pct'] = 100.0 * entry['ci_covered'] / total if total else None
         out.append(entry)
     return out
 
@@ -330,6 +331,11 @@ def format_table(table: Sequence[Mapping]) -> str:
                      f'{cover:>8s}')
     lines.append('worst case over the seeds; bars: position 0.59 um, force mode 4.48 mN, '
                  'overshoot 7.9 %, 2 switches')
+    covered = sum(r.get('ci_covered') or 0 for r in table)
+    fitted = sum(r.get('ci_fitted') or 0 for r in table)
+    if fitted:
+        lines.append(f'CI cover over every fit: {covered} of {fitted} 95 % intervals hold '
+                     f'their truth ({100.0 * covered / fitted:.1f} %; bar 85 %)')
     return '\n'.join(lines)
 
 

@@ -89,6 +89,9 @@ def test_the_table_takes_the_worst_seed_and_counts_outcomes():
     assert entry['contact_overshoot_pct'] == 9.0 and entry['mode_switches'] == '1/2'
     assert entry['completed'] == 1 and entry['within_bars'] == 1
     assert entry['ci_coverage_pct'] == pytest.approx(100.0 * 7 / 8)
+    other = dict(base, preset='q', ci_covered=1, ci_fitted=4)
+    assert 'CI cover over every fit: 8 of 12 95 % intervals hold their truth (66.7 %' in \
+        sweep.format_table(sweep.aggregate([base, worse, other]))
     assert '-' in sweep.format_table(sweep.aggregate([dict(base, ci_fitted=None)]))
 
 
