@@ -86,9 +86,9 @@ from typing import Mapping
 
 import numpy as np
 from scipy import signal, stats
-from scipy.linalg import expm
 from scipy.optimize import least_squares
 
+from .plant import _discretize
 from .supervisor import Phase
 
 __all__ = ['Characterization', 'characterize', 'fit_kelvin_voigt', 'fit_hertz_sls',
@@ -287,17 +287,13 @@ def _zoh_inverse(mass_kg: float, damping_n_s_per_m: float, stiffness_n_per_m: fl
                  step_s: float) -> tuple[float, float, float]:
     """``(a, b1, b0)`` of ``v_k+1 = a v_k + b1 x_k+1 + b0 x_k``: the velocity of a mass on a
     spring and a dashpot at the samples, from its positions there, when the force that drives
-    it is held over each period (its exact discretization, the held force eliminated).
+    it is held over each period (the plant's exact discretization, the held force
+    eliminated).
     """
-    m, c, k, h = mass_kg, damping_n_s_per_m, stiffness_n_per_m, step_s
-    aug = np.zeros((3, 3))
-    aug[0, 1] = h
-    aug[1, 0], aug[1, 1], aug[1, 2] = -k / m * h, -c / m * h, h / m
-    e = expm(aug)
-    phi, gam = e[:2, :2], e[:2, 2]
-    ratio = gam[1] / gam[0]
-    return (float(phi[1, 1] - ratio * phi[0, 1]), float(ratio),
-            float(phi[1, 0] - ratio * phi[0, 0]))
+    (p00, p01, p10, p11), (g0, g1) = _discretize(mass_kg, damping_n_s_per_m,
+                                                 stiffness_n_per_m, step_s)
+    ratio = g1 / g0
+    return p11 - ratio * p01, ratio, p10 - ratio * p00
 
 
 def _stage_model(stage: Mapping | None) -> tuple[float, float, float] | None:
@@ -812,12 +808,9 @@ def characterize_series(series: Mapping[str, np.ndarray], stage: Mapping,
     """
     model = stage.get('object_model', 'kelvin_voigt')
     phase = series.get('phase')
-    stage_model = None
-    if identified is not None:
-        stage_model = {key: identified.get(key) for key in STAGE_MODEL_KEYS}
     out = characterize(series['t_s'], series['x_meas_m'], series['f_meas_n'], phase, model,
                        stage.get('object_indenter_radius_m'), stage.get('object_poisson_ratio'),
-                       stage_model)
+                       identified)
     if truth:
         window = fit_window(phase, np.asarray(series['t_s']).size)
         add_truth(out, stage, series.get('x_true_m'), series.get('f_true_n'), window)

@@ -351,24 +351,25 @@ def _openloop(params) -> tuple[dict | None, np.ndarray | None]:
     return traces, np.asarray(model.pi.thresholds)
 
 
-def _stage_params(params) -> dict | None:
-    """The stage's parameters of a run (``nanocube_sim`` over ``/**``), or None."""
-    if not params or 'nanocube_sim' not in params:
+def _node_params(params, node: str) -> dict | None:
+    """One node's parameters of a run (``node`` over ``/**``), or None if it has none."""
+    if not params or node not in params:
         return None
     merged = dict(params.get('/**', {}))
-    merged.update(params['nanocube_sim'])
+    merged.update(params[node])
     return merged
+
+
+def _stage_params(params) -> dict | None:
+    """The stage's parameters of a run (``nanocube_sim`` over ``/**``), or None."""
+    return _node_params(params, 'nanocube_sim')
 
 
 def _controller_params(params) -> dict | None:
     """The controller's parameters of a run (``fp_controller`` over ``/**``: its identified
     stage for the characterization), or None.
     """
-    if not params or 'fp_controller' not in params:
-        return None
-    merged = dict(params.get('/**', {}))
-    merged.update(params['fp_controller'])
-    return merged
+    return _node_params(params, 'fp_controller')
 
 
 def _json_clean(obj):
